@@ -1,9 +1,16 @@
 # @package _global_
-# The paper's Table 1: every algorithm × {2u1o, 3u2o} × {ave, min} × 3 seeds.
-#   code-train -m +experiment=table1                       # sequential
-#   code-train -m +experiment=table1 hydra/launcher=joblib  # parallel local runs
+# The paper's Table 1: every algorithm × {2u1o, 3u2o} × {ave, min} × 3 seeds (72 runs).
+#   code-train -m +experiment=table1                                      # sequential
+#   code-train -m +experiment=table1 hydra/launcher=local_parallel        # 2 runs at a time
+#   code-report runs/table1
 # Each run writes runs/table1/<env>-<reward>/<algo>/seed<seed>; rerunning the sweep skips
 # finished runs (train.resume=true continues interrupted ones).
+#
+# Budget: 1500 episodes per run, exploration annealed over the first 1000 — the budget at
+# which CoDe passes 95 % on 2U1O (docs/results.md) and the whole sweep fits about an hour
+# on a 2-core machine. The paper trains far longer (its epsilon schedule spans 12 000
+# episodes); raise train.episodes / exploration.anneal_episodes on the command line for a
+# longer sweep, e.g. train.episodes=6000 exploration.anneal_episodes=4000.
 hydra:
   sweeper:
     params:
@@ -16,9 +23,9 @@ hydra:
     subdir: ${env.name}-${reward}/${algo.name}/seed${seed}
 
 train:
-  episodes: 3000
-  eval_every: 500
+  episodes: 1500
+  eval_every: 250
   checkpoint_every: 500
   progress: false
 exploration:
-  anneal_episodes: 2000
+  anneal_episodes: 1000

@@ -1,0 +1,23 @@
+# @package _global_
+# Beyond the paper: more UAVs. CoDe and the two best other algorithms of the paper's
+# comparison on 2U1O (Naive Default, VDN; docs/results.md) on 5U3O and 8U4O, 3 seeds.
+#   code-train -m +experiment=beyond hydra/launcher=local_parallel
+#   code-report runs/beyond
+# Same per-run budget as +experiment=table1.
+hydra:
+  sweeper:
+    params:
+      env: 5u3o,8u4o
+      algo: code,naive_default,vdn
+      seed: 0,1,2
+  sweep:
+    dir: runs/beyond
+    subdir: ${env.name}-${reward}/${algo.name}/seed${seed}
+
+train:
+  episodes: 1500
+  eval_every: 250
+  checkpoint_every: 500
+  progress: false
+exploration:
+  anneal_episodes: 1000
