@@ -8,6 +8,8 @@ scenario × reward × algorithm and aggregates over seeds:
   reward over its last 100 episodes (and the paper's within-run std, pooled);
 * ``learning_curves.png`` / ``.pdf``: one panel per scenario × reward, per algorithm the
   seed-mean of a 100-episode moving average with a ±1 std band across seeds;
+* ``table1_vs_paper.md``: our Table 1 beside the paper's (its values and ranks) for the
+  settings the paper reports;
 * ``evaluation.md``: success and collision rates on the held-back test seeds of the actor
   chosen on validation seeds, the last actor's success rate, wall time and the time to
   90 % / 95 % validation success (``summary.json``) where present.
@@ -30,6 +32,19 @@ import numpy as np
 
 REWARD_TAG = "train/episode_reward"
 ALGO_ORDER = ("code", "naive_default", "maddpg", "vdn", "coma", "shapley", "iql")
+
+# The paper's Table 1: mean ± std of the reward over the last 100 training episodes
+# (its std is within one run's 100 episodes). Reference data, typed in from the paper.
+PAPER_TABLE1: dict[tuple[str, str], dict[str, tuple[float, float]]] = {
+    ("2u1o", "ave"): {"code": (10.3548, 7.4983), "naive_default": (7.5414, 5.9884), "vdn": (-3.7882, 4.3642),
+                      "coma": (3.1346, 6.2866), "shapley": (-6.5211, 2.3877), "iql": (1.9271, 5.4299)},
+    ("3u2o", "ave"): {"code": (8.1630, 3.5079), "naive_default": (1.5522, 4.9130), "vdn": (1.2905, 4.2112),
+                      "coma": (-2.3754, 5.0504), "shapley": (1.6017, 6.9373), "iql": (-3.8316, 8.0040)},
+    ("2u1o", "min"): {"code": (15.0234, 2.7736), "naive_default": (4.6630, 2.6657), "vdn": (1.9819, 4.2387),
+                      "coma": (-8.4646, 5.0645), "shapley": (-7.0930, 0.1360), "iql": (2.3201, 6.4832)},
+    ("3u2o", "min"): {"code": (5.8231, 5.2555), "naive_default": (0.3393, 3.7980), "vdn": (1.3205, 2.5263),
+                      "coma": (-8.7307, 6.5867), "shapley": (-7.4533, 0.0911), "iql": (-3.2055, 6.4764)},
+}
 
 
 @dataclass
@@ -98,13 +113,24 @@ def _fmt(values: list[float]) -> str:
     return f"{mean:.2f} ± {std:.2f}"
 
 
-def table1(runs: list[Run], last: int, out: Path) -> str:
-    groups = sorted({r.group for r in runs})
-    algos = _algos(runs)
+def _cells(runs: list[Run]) -> dict[tuple, list[Run]]:
+    """Runs with logged episodes by ``((env, reward), algo)``."""
     cells: dict[tuple, list[Run]] = defaultdict(list)
     for r in runs:
         if r.rewards:
             cells[(r.group, r.algo)].append(r)
+    return cells
+
+
+def _ranks(means: dict[str, float]) -> dict[str, int]:
+    order = sorted(means, key=means.get, reverse=True)
+    return {algo: order.index(algo) + 1 for algo in means}
+
+
+def table1(runs: list[Run], last: int, out: Path) -> str:
+    groups = sorted({r.group for r in runs})
+    algos = _algos(runs)
+    cells = _cells(runs)
     header = "| scenario | " + " | ".join(algos) + " |"
     lines = [header, "|" + "---|" * (len(algos) + 1)]
     rows_csv = []
@@ -129,6 +155,40 @@ def table1(runs: list[Run], last: int, out: Path) -> str:
         writer = csv.DictWriter(handle, fieldnames=list(rows_csv[0]) if rows_csv else ["scenario"])
         writer.writeheader()
         writer.writerows(rows_csv)
+    return text
+
+
+def paper_comparison(runs: list[Run], last: int, out: Path) -> str | None:
+    """Our Table 1 beside the paper's, with the rank of each algorithm in both.
+
+    Only the ordering compares: the paper's environment differs from ours in details that
+    set the reward scale (docs/environment.md). Our ± is across seeds, the paper's within
+    one run's last 100 episodes; ``episode std`` is ours pooled over seeds, its nearest match.
+    """
+    cells = _cells(runs)
+    groups = [g for g in PAPER_TABLE1 if any(key[0] == g for key in cells)]
+    if not groups:
+        return None
+    lines = ["| scenario | algorithm | paper | paper rank | here (across seeds) | here: episode std | here rank |",
+             "|---|---|---|---|---|---|---|"]
+    for group in groups:
+        paper = PAPER_TABLE1[group]
+        ours = {algo: [statistics.fmean(r.rewards[-last:]) for r in cells[(group, algo)]]
+                for algo in _algos(runs) if (group, algo) in cells and algo.split("[")[0] in paper}
+        paper_rank = _ranks({algo: mean for algo, (mean, _) in paper.items()})
+        our_rank = _ranks({algo: statistics.fmean(v) for algo, v in ours.items()})
+        for algo in sorted(paper, key=paper_rank.get):
+            mean, std = paper[algo]
+            head = f"| {group[0].upper()} r_{group[1]} | {{}} | {mean:.2f} ± {std:.2f} | {paper_rank[algo]} |"
+            variants = [label for label in ours if label.split("[")[0] == algo]
+            if not variants:
+                lines.append(head.format(algo) + " — | — | — |")
+            for label in variants:
+                pooled = [v for r in cells[(group, label)] for v in r.rewards[-last:]]
+                lines.append(head.format(label) + f" {_fmt(ours[label])} (n={len(ours[label])}) | "
+                             f"{statistics.pstdev(pooled):.2f} | {our_rank[label]} |")
+    text = "\n".join(lines) + "\n"
+    (out / "table1_vs_paper.md").write_text(text)
     return text
 
 
@@ -222,6 +282,9 @@ def report(root: Path, out: Path | None = None, last: int = 100, window: int = 1
     if empty:
         notes.append("without any logged episode (left out): " + ", ".join(str(r.path.relative_to(root)) for r in empty))
     text = "## Table 1\n\n" + table1(used, last, out)
+    beside = paper_comparison(used, last, out)
+    if beside:
+        text += "\n## Beside the paper's Table 1\n\n" + beside
     learning_curves(used, window, out)
     ev = evaluation(used, out)
     if ev:

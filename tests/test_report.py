@@ -27,10 +27,21 @@ def test_report_writes_table_curves_and_evaluation(sweep, tmp_path):
     text = report(sweep, tmp_path, last=100, window=4)
     assert "2U1O r_ave" in text and "(n=3)" in text
     assert "unfinished" in text and "seed2" in text
-    for name in ("table1.md", "table1.csv", "learning_curves.png", "learning_curves.pdf", "evaluation.md"):
+    for name in ("table1.md", "table1.csv", "learning_curves.png", "learning_curves.pdf", "evaluation.md",
+                 "table1_vs_paper.md"):
         assert (tmp_path / name).is_file(), name
     rows = list(csv.DictReader(open(tmp_path / "table1.csv")))
     assert rows[0]["algo"].startswith("code[") and int(rows[0]["seeds"]) == 3
+
+
+def test_paper_comparison_ranks_both_tables(sweep, tmp_path):
+    report(sweep, tmp_path, last=100, window=4)
+    rows = [line.split(" | ") for line in (tmp_path / "table1_vs_paper.md").read_text().splitlines()[2:]]
+    assert len(rows) == 6 and {r[0] for r in rows} == {"| 2U1O r_ave"}  # only the setting that was run
+    by_algo = {r[1]: r for r in rows}
+    assert by_algo["code[dpg]"][2] == "10.35 ± 7.50" and by_algo["code[dpg]"][3] == "1"
+    assert by_algo["code[dpg]"][4].endswith("(n=3)") and by_algo["code[dpg]"][6] == "1 |"
+    assert by_algo["shapley"][3] == "6" and by_algo["shapley"][4] == "—"  # in the paper, not run here
 
 
 def test_report_of_empty_folder_says_what_is_missing(tmp_path, capsys):
