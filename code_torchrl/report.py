@@ -212,8 +212,10 @@ def learning_curves(runs: list[Run], window: int, out: Path) -> None:
     cols = min(2, len(groups))
     rows = math.ceil(len(groups) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 4 * rows), squeeze=False)
+    algos = _algos(runs)
+    colors = {algo: plt.get_cmap("tab10")(i % 10) for i, algo in enumerate(algos)}  # one colour per algorithm in every panel
     for ax, group in zip(axes.flat, groups):
-        for algo in _algos(runs):
+        for algo in algos:
             curves = [moving_average(r.rewards, window) for r in runs if r.group == group and r.algo == algo and r.rewards]
             if not curves:
                 continue
@@ -221,8 +223,8 @@ def learning_curves(runs: list[Run], window: int, out: Path) -> None:
             stack = np.stack([c[:length] for c in curves])
             mean, std = stack.mean(0), stack.std(0)
             x = np.arange(length) + min(window, length)
-            ax.plot(x, mean, label=f"{algo} ({len(curves)})")
-            ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+            ax.plot(x, mean, label=f"{algo} ({len(curves)})", color=colors[algo])
+            ax.fill_between(x, mean - std, mean + std, alpha=0.2, color=colors[algo])
         ax.set_title(f"{group[0].upper()} with r_{group[1]}")
         ax.set_xlabel("training episode")
         ax.set_ylabel(f"episode reward ({window}-episode mean)")
