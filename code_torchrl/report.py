@@ -12,7 +12,8 @@ scenario × reward × algorithm and aggregates over seeds:
   settings the paper reports;
 * ``evaluation.md``: success and collision rates on the held-back test seeds of the actor
   chosen on validation seeds, the last actor's success rate, wall time and the time to
-  90 % / 95 % validation success (``summary.json``) where present.
+  90 % / 95 % validation success (``summary.json``) where present, and ``test_metrics.md``:
+  the test success and collision rates as settings × algorithms tables.
 
 Unfinished runs (no ``summary.json``) are used with what they have logged and listed.
 """
@@ -263,7 +264,22 @@ def evaluation(runs: list[Run], out: Path) -> str | None:
                 )
     text = "\n".join(lines) + "\n"
     (out / "evaluation.md").write_text(text)
+    (out / "test_metrics.md").write_text(test_metric_tables(finished))
     return text
+
+
+def test_metric_tables(finished: list[Run]) -> str:
+    """Test success and collision rates laid out like Table 1 (settings × algorithms)."""
+    algos = _algos(finished)
+    parts = []
+    for key, title in (("success_rate", "test success"), ("collision_rate", "test collisions")):
+        lines = [f"| {title} | " + " | ".join(algos) + " |", "|---" * (len(algos) + 1) + "|"]
+        for group in sorted({r.group for r in finished}):
+            cells = [_fmt([r.summary["eval"][key] for r in finished if r.group == group and r.algo == algo])
+                     for algo in algos]
+            lines.append(f"| {group[0].upper()} r_{group[1]} | " + " | ".join(cells) + " |")
+        parts.append("\n".join(lines) + "\n")
+    return "\n".join(parts)
 
 
 def report(root: Path, out: Path | None = None, last: int = 100, window: int = 100) -> str:

@@ -28,7 +28,7 @@ def test_report_writes_table_curves_and_evaluation(sweep, tmp_path):
     assert "2U1O r_ave" in text and "(n=3)" in text
     assert "unfinished" in text and "seed2" in text
     for name in ("table1.md", "table1.csv", "learning_curves.png", "learning_curves.pdf", "evaluation.md",
-                 "table1_vs_paper.md"):
+                 "table1_vs_paper.md", "test_metrics.md"):
         assert (tmp_path / name).is_file(), name
     rows = list(csv.DictReader(open(tmp_path / "table1.csv")))
     assert rows[0]["algo"].startswith("code[") and int(rows[0]["seeds"]) == 3
