@@ -113,6 +113,9 @@ class TrainConfig:
     progress: bool = True
     threads: int = 1
     collector_workers: int = 0  # 0: collect in this process; k: k TorchRL worker processes
+    # False: delete buffer.pt once the run has finished (hundreds of MB to GBs a run). Only
+    # extending a finished run needs it; the sweeps (conf/experiment) set False.
+    keep_buffer: bool = True
     time_budget_s: float = 0.0
 
 

@@ -186,6 +186,10 @@ class Trainer:
         buffer_path = self.run_dir / BUFFER
         if buffer_path.exists():
             self.buffer.load_state_dict(load_checkpoint(buffer_path, map_location=self.cfg.device)["buffer"])
+        elif not self.learner.on_policy:
+            logging.getLogger(__name__).warning(
+                "%s has no %s (train.keep_buffer=false removed it): resuming with an empty replay buffer",
+                self.run_dir, BUFFER)
 
     # ------------------------------------------------------------------ loop
     def elapsed(self) -> float:
@@ -286,7 +290,10 @@ class Trainer:
         finally:
             collector.shutdown()
             bar.close()
-        return self._summary(self._test())
+        summary = self._summary(self._test())
+        if not cfg.train.keep_buffer:
+            (self.run_dir / BUFFER).unlink(missing_ok=True)  # after the summary: a kill before it leaves a resumable run
+        return summary
 
     def _summary(self, test: dict[str, Any]) -> dict[str, Any]:
         rewards = list(self.recent["episode_reward"])

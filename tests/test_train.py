@@ -63,6 +63,17 @@ def test_resume_continues_counters_and_optimiser(tmp_path):
     assert episodes == sorted(set(episodes)) and episodes[-1] == second["episodes"] - 1
 
 
+def test_finished_run_drops_its_buffer_only_when_asked(tmp_path, caplog):
+    kept, dropped = tmp_path / "kept", tmp_path / "dropped"
+    train(make_cfg(kept, "train.episodes=24"))
+    train(make_cfg(dropped, "train.episodes=24", "train.keep_buffer=false"))
+    assert (kept / "buffer.pt").is_file()
+    assert not (dropped / "buffer.pt").exists() and (dropped / "checkpoint.pt").is_file()
+    with caplog.at_level("WARNING"):
+        extended = train(make_cfg(dropped, "train.episodes=48", "train.resume=true"))
+    assert extended["episodes"] >= 48 and "empty replay buffer" in caplog.text
+
+
 def test_existing_run_folder_is_not_overwritten_silently(tmp_path):
     train(make_cfg(tmp_path, "train.episodes=8", "train.warmup_episodes=100"))
     with pytest.raises(ValueError, match="train.resume=true"):

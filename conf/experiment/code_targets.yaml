@@ -16,6 +16,7 @@ train:
   episodes: 1500
   eval_every: 250
   checkpoint_every: 500
+  keep_buffer: false  # finished runs are skipped on reruns; their replay buffers only fill the disk
   progress: false
 exploration:
   anneal_episodes: 1000

@@ -16,4 +16,5 @@ train:
   episodes: 1500
   eval_every: 250
   checkpoint_every: 500
+  keep_buffer: false  # finished runs are skipped on reruns; their replay buffers only fill the disk
   progress: false
