@@ -236,6 +236,10 @@ def evaluate_policy(cfg: Any, spec: str, bar: tqdm | None = None) -> tuple[str, 
     sel = cat["planned"] > 0
     planning_ms = cat["call_s"][sel] / cat["planned"][sel] * 1e3
     energy_ep = cat["energy"].sum(-1)
+    # Why an episode failed: it collided, or it ended early otherwise (a UAV left the arena),
+    # or it ran out of time; with the success rate these four rates sum to 1.
+    failed = ~cat["success"] & ~cat["collision"]
+    ran_out = cat["steps"] >= int(cfg.env.max_steps)
     summary = {
         "policy": spec,
         "episodes": E,
@@ -255,6 +259,8 @@ def evaluate_policy(cfg: Any, spec: str, bar: tqdm | None = None) -> tuple[str, 
         "d_u2u_incl_collision_step_mean": float(cat["min_dist_u2u"].double().mean()),
         "collision_rate": float(cat["collision"].double().mean()),
         "success_rate": float(cat["success"].double().mean()),
+        "exit_rate": float((failed & ~ran_out).double().mean()),
+        "timeout_rate": float((failed & ran_out).double().mean()),
         "episode_reward_mean": _mean_std(cat["episode_reward"])[0],
         "episode_reward_std": _mean_std(cat["episode_reward"])[1],
         "steps_mean": float(cat["steps"].double().mean()),
@@ -298,15 +304,17 @@ def markdown_table(results: dict[str, dict[str, Any]], scenario: str, reward: st
     """One side-by-side markdown table of Table 2's metrics."""
     lines = [
         f"| {scenario}, r_{reward} | reaction time / decision (ms) | per planning decision (ms) "
-        "| energy cost (rad / episode) | d_U2O (m) | d_U2U (m) | collision rate | success rate | episode reward |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| energy cost (rad / episode) | d_U2O (m) | d_U2U (m) | collision rate | success rate | episode reward "
+        "| left the arena | timed out |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for label, r in results.items():
         lines.append(
             f"| {label} | {_ms(r['reaction_ms_mean'], r['reaction_ms_std'])} | "
             f"{_ms(r['reaction_ms_planning_mean'], r['reaction_ms_planning_std'])} | "
             f"{r['energy_episode_mean']:.2f} ± {r['energy_episode_std']:.2f} | {r['d_u2o_mean']:.2f} | {r['d_u2u_mean']:.2f} | "
-            f"{r['collision_rate']:.0%} | {r['success_rate']:.0%} | {r['episode_reward_mean']:.2f} ± {r['episode_reward_std']:.2f} |"
+            f"{r['collision_rate']:.0%} | {r['success_rate']:.0%} | {r['episode_reward_mean']:.2f} ± {r['episode_reward_std']:.2f} | "
+            f"{r['exit_rate']:.0%} | {r['timeout_rate']:.0%} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -53,9 +53,17 @@ def test_two_policies_write_json_and_markdown(tmp_path):
             assert isinstance(row[key], float), (label, key)
         assert row["reaction_ms_mean"] > 0
     assert data["results"]["straight"]["collision_rate"] == 1.0
+    for row in data["results"].values():  # every episode ends in exactly one of the four ways
+        outcomes = row["success_rate"] + row["collision_rate"] + row["exit_rate"] + row["timeout_rate"]
+        assert abs(outcomes - 1.0) < 1e-9
     table = (tmp_path / "table.md").read_text().strip().splitlines()
     assert len(table) == 2 + 2 and "reaction time" in table[0] and table[2].startswith("| straight |")
     assert payload["results"].keys() == data["results"].keys()
+
+
+def test_episodes_cut_by_the_horizon_count_as_timed_out(tmp_path):
+    row = run_evaluation(eval_cfg(tmp_path, "env=2u1o", "env.max_steps=3", "policies=[straight]", "episodes=4"))["results"]["straight"]
+    assert row["timeout_rate"] == 1.0 and row["exit_rate"] == 0.0 and row["collision_rate"] == 0.0
 
 
 def test_checkpoint_policy_and_batched_episodes_match(tmp_path, checkpoints):
