@@ -1,7 +1,5 @@
 """Tests of CoDeLoss and the shared episode-loss helpers on synthetic padded episode batches."""
 
-import warnings
-
 import pytest
 import torch
 from tensordict import TensorDict
@@ -15,13 +13,7 @@ OBS = (V, 4, 2)
 LENGTHS = [7, 3, 5, 1]
 OUT_KEYS = ["loss_actor", "loss_value", "q_tot", "baseline", "advantage_mean", "advantage_std", "td_error"]
 
-
-@pytest.fixture(autouse=True)
-def _quiet():
-    torch.manual_seed(0)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="No target network updater")
-        yield
+pytestmark = pytest.mark.usefixtures("seeded_quiet_losses")
 
 
 def make_batch(n=3, lengths=LENGTHS, state_key="state", obs_key=("agents", "observation"), d=1):
@@ -78,47 +70,55 @@ class RecordingSampler:
         return s
 
 
-def reference_baseline(critic, state, joint_obs, action, samples):
-    """Algorithm 2 written plainly: for i, for j != i, for l."""
-    n = action.shape[-1]
-    b = torch.zeros_like(action)
+def reference_baseline(critic, state, joint_obs, action, samples, vector=False):
+    """Algorithm 2 written plainly: for i, for j != i, for l.
+
+    Scalar actions ``[*, n]`` with samples ``[*, n, J, K]``, or with ``vector=True``
+    actions ``[*, n, d]`` with samples ``[*, n, J, K, d]``."""
+    act, smp = (action, samples) if vector else (action.unsqueeze(-1), samples.unsqueeze(-1))
+    n = act.shape[-2]
+    b = act.new_zeros(act.shape[:-1])
     with torch.no_grad():
         for i in range(n):
             others = [j for j in range(n) if j != i] or [None]
             values = []
             for c, j in enumerate(others):
-                for l in range(samples.shape[-1]):
-                    a, m = action.clone(), torch.ones_like(action)
+                for l in range(smp.shape[-2]):
+                    a, m = act.clone(), act.new_ones(act.shape[:-1])
                     if j is not None:
-                        a[..., j], m[..., j] = 0.0, 0.0
-                    a[..., i] = samples[..., i, c, l]
-                    values.append(critic(state, joint_obs, a, m).squeeze(-1))
+                        a[..., j, :], m[..., j] = 0.0, 0.0
+                    a[..., i, :] = smp[..., i, c, l, :]
+                    values.append(critic(state, joint_obs, a if vector else a[..., 0], m).squeeze(-1))
             b[..., i] = torch.stack(values).mean(0)
     return b
 
 
-def reference_losses(loss, actor, critic, td, n):
-    """Losses of one batch recomputed episode by episode (loops, no shared helpers)."""
+def reference_losses(loss, actor, critic, td, n, samples, use_state=True, vector=False):
+    """Stochastic-update losses of one batch recomputed episode by episode (loops, no shared
+    helpers); ``samples [E, T, n, J, K(, d)]`` are the counterfactual actions the loss drew.
+    For vector actions the log-density sums over the ``d`` components."""
     la, lv, cnt = 0.0, 0.0, 0
     target = loss.target_value_network_params
+
+    def as_critic_input(x):  # the critic of scalar actions takes [*, n]
+        return x if vector else x[..., 0]
+
     for e, L in enumerate(LENGTHS):
         obs = td["agents", "observation"][e, :L]
         nobs = td["next", "agents", "observation"][e, :L]
-        seq = torch.cat([obs[:1], nobs])
-        loc = actor.forward_sequence(seq.unsqueeze(0))[0, ..., 0]  # [L + 1, n]
-        s, ns = td["state"][e, :L], td["next", "state"][e, :L]
-        a = td["agents", "action"][e, :L, :, 0]
+        loc = actor.forward_sequence(torch.cat([obs[:1], nobs]).unsqueeze(0))[0]  # [L + 1, n, d]
+        s, ns = (td["state"][e, :L], td["next", "state"][e, :L]) if use_state else (None, None)
+        a = td["agents", "action"][e, :L]  # [L, n, d]
         r = td["next", "agents", "reward"][e, :L, 0, 0]
         term = td["next", "terminated"][e, :L, 0].float()
         with target.to_module(critic):
-            qn = critic(ns, nobs.reshape(L, -1), loc[1:].detach()).squeeze(-1)
+            qn = critic(ns, nobs.reshape(L, -1), as_critic_input(loc[1:].detach())).squeeze(-1)
         y = (r + 0.99 * (1 - term) * qn).detach()
-        q = critic(s, obs.reshape(L, -1), a).squeeze(-1)
+        q = critic(s, obs.reshape(L, -1), as_critic_input(a)).squeeze(-1)
         lv = lv + (q - y).pow(2).sum()
-        samples = loss._test_samples[e, :L]
-        b = reference_baseline(critic, s, obs.reshape(L, -1), a, samples)
+        b = reference_baseline(critic, s, obs.reshape(L, -1), as_critic_input(a), samples[e, :L], vector=vector)
         adv = q.detach()[:, None] - b
-        logp = torch.distributions.Normal(loc[:-1], 0.2).log_prob(a)
+        logp = torch.distributions.Normal(loc[:-1], 0.2).log_prob(a).sum(-1)  # [L, n]
         la = la - (logp * adv).sum() / n
         cnt += L
     return la / cnt, lv / cnt
@@ -157,8 +157,7 @@ def test_forward_matches_reference_with_recorded_samples():
     assert len(sampler.samples) == 1 and sampler.samples[0].shape == (int(mask.sum()), 3, 2, K)
     full = torch.zeros(E, T, 3, 2, K)
     full[mask] = sampler.samples[0]
-    loss._test_samples = full
-    ref_actor, ref_value = reference_losses(loss, actor, critic, td, 3)
+    ref_actor, ref_value = reference_losses(loss, actor, critic, td, 3, full)
     torch.testing.assert_close(out["loss_value"], ref_value, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(out["loss_actor"], ref_actor, rtol=1e-5, atol=1e-6)
     assert set(out.keys()) == set(OUT_KEYS)

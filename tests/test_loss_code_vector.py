@@ -4,7 +4,6 @@ References are plain loops over episodes, agents, coalitions and samples, as in
 ``test_loss_code.py``; a masked agent has all ``d`` components 0 and its one mask bit 0.
 """
 
-import warnings
 
 import pytest
 import torch
@@ -24,62 +23,13 @@ from code_torchrl.losses import (
     uniform_action_sampler,
 )
 from code_torchrl.models import AgentCritic, CentralCritic, GRUActor, ShapleyCritic
-from test_loss_code import E, LENGTHS, OBS, OUT_KEYS, S, T, V, RecordingSampler, make_batch, make_loss
+from test_loss_code import (E, LENGTHS, OBS, OUT_KEYS, S, T, V, RecordingSampler, make_batch, make_loss, reference_baseline,
+                            reference_losses)
 
 D2 = 2
 K = 4
 
-
-@pytest.fixture(autouse=True)
-def _quiet():
-    torch.manual_seed(0)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="No target network updater")
-        yield
-
-
-def reference_baseline(critic, state, joint_obs, action, samples):
-    """Algorithm 2 for vector actions ``[*, n, d]``, samples ``[*, n, J, K, d]``: for i, for j != i, for l."""
-    n = action.shape[-2]
-    b = action.new_zeros(action.shape[:-1])
-    with torch.no_grad():
-        for i in range(n):
-            others = [j for j in range(n) if j != i] or [None]
-            values = []
-            for c, j in enumerate(others):
-                for l in range(samples.shape[-2]):
-                    a, m = action.clone(), action.new_ones(action.shape[:-1])
-                    if j is not None:
-                        a[..., j, :], m[..., j] = 0.0, 0.0
-                    a[..., i, :] = samples[..., i, c, l, :]
-                    values.append(critic(state, joint_obs, a, m).squeeze(-1))
-            b[..., i] = torch.stack(values).mean(0)
-    return b
-
-
-def reference_losses(loss, actor, critic, td, n, samples, use_state=True):
-    """CoDe's stochastic-update losses recomputed episode by episode (log-density summed over d)."""
-    la, lv, cnt = 0.0, 0.0, 0
-    target = loss.target_value_network_params
-    for e, L in enumerate(LENGTHS):
-        obs = td["agents", "observation"][e, :L]
-        nobs = td["next", "agents", "observation"][e, :L]
-        loc = actor.forward_sequence(torch.cat([obs[:1], nobs]).unsqueeze(0))[0]  # [L + 1, n, d]
-        s, ns = (td["state"][e, :L], td["next", "state"][e, :L]) if use_state else (None, None)
-        a = td["agents", "action"][e, :L]  # [L, n, d]
-        r = td["next", "agents", "reward"][e, :L, 0, 0]
-        term = td["next", "terminated"][e, :L, 0].float()
-        with target.to_module(critic):
-            qn = critic(ns, nobs.reshape(L, -1), loc[1:].detach()).squeeze(-1)
-        y = (r + 0.99 * (1 - term) * qn).detach()
-        q = critic(s, obs.reshape(L, -1), a).squeeze(-1)
-        lv = lv + (q - y).pow(2).sum()
-        b = reference_baseline(critic, s, obs.reshape(L, -1), a, samples[e, :L])
-        adv = q.detach()[:, None] - b
-        logp = torch.distributions.Normal(loc[:-1], 0.2).log_prob(a).sum(-1)  # [L, n]
-        la = la - (logp * adv).sum() / n
-        cnt += L
-    return la / cnt, lv / cnt
+pytestmark = pytest.mark.usefixtures("seeded_quiet_losses")
 
 
 def recorded_forward(n, **kw):
@@ -170,7 +120,7 @@ def test_batched_baseline_matches_reference_loop_vector(baseline):
     if baseline == "counterfactual":
         samples = torch.rand(E, T, 3, 2, K, D2) * 2 - 1
         b = loss.compute_baseline(batch.state, obs_j, batch.action, samples)
-        ref = reference_baseline(critic, batch.state, obs_j, batch.action, samples)
+        ref = reference_baseline(critic, batch.state, obs_j, batch.action, samples, vector=True)
     else:
         b = loss.compute_baseline(batch.state, obs_j, batch.action)
         ref = torch.stack([
@@ -183,7 +133,7 @@ def test_batched_baseline_matches_reference_loop_vector(baseline):
 
 def test_forward_matches_reference_vector():
     loss, actor, critic, td, out, samples = recorded_forward(3)
-    ref_actor, ref_value = reference_losses(loss, actor, critic, td, 3, samples)
+    ref_actor, ref_value = reference_losses(loss, actor, critic, td, 3, samples, vector=True)
     torch.testing.assert_close(out["loss_value"], ref_value, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(out["loss_actor"], ref_actor, rtol=1e-5, atol=1e-6)
     assert set(out.keys()) == set(OUT_KEYS)
@@ -192,7 +142,7 @@ def test_forward_matches_reference_vector():
 def test_single_agent_vector():
     loss, actor, critic, td, out, samples = recorded_forward(1, use_state=False, state_dim=None)
     (out["loss_actor"] + out["loss_value"]).backward()
-    ref_actor, ref_value = reference_losses(loss, actor, critic, td, 1, samples, use_state=False)
+    ref_actor, ref_value = reference_losses(loss, actor, critic, td, 1, samples, use_state=False, vector=True)
     torch.testing.assert_close(out["loss_value"], ref_value, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(out["loss_actor"], ref_actor, rtol=1e-5, atol=1e-6)
     batch = loss.episode_batch(td).compact()

@@ -6,7 +6,6 @@ permutations or bins, without the batched helpers of ``code_torchrl.losses``.
 
 import itertools
 import math
-import warnings
 
 import pytest
 import torch
@@ -44,13 +43,7 @@ U = 5
 GAMMA = 0.99
 ALGOS = ["maddpg", "vdn", "iql", "shapley", "shapley_exact", "coma"]
 
-
-@pytest.fixture(autouse=True)
-def _quiet():
-    torch.manual_seed(0)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="No target network updater")
-        yield
+pytestmark = pytest.mark.usefixtures("seeded_quiet_losses")
 
 
 def coma_batch(n=N, **kw):
