@@ -97,10 +97,27 @@ def find_runs(root: Path) -> list[Run]:
     return runs
 
 
+def _base(label: str) -> str:
+    """The algorithm of a label: ``code[dpg]`` -> ``code``."""
+    return label.split("[")[0]
+
+
+def _setting(group: tuple[str, str]) -> str:
+    """Row label of a scenario × reward, e.g. ``2U1O r_ave``."""
+    return f"{group[0].upper()} r_{group[1]}"
+
+
+def _matrix(corner: str, algos: list[str], rows: list[tuple[str, list[str]]]) -> str:
+    """Markdown table: one row per setting, one column per algorithm."""
+    lines = [f"| {corner} | " + " | ".join(algos) + " |", "|" + "---|" * (len(algos) + 1)]
+    lines += ["| " + " | ".join([label, *cells]) + " |" for label, cells in rows]
+    return "\n".join(lines) + "\n"
+
+
 def _algos(runs: list[Run]) -> list[str]:
     """Algorithms present, in the paper's column order (variants beside their base)."""
     def rank(label: str) -> tuple[int, str]:
-        base = label.split("[")[0]
+        base = _base(label)
         return (ALGO_ORDER.index(base) if base in ALGO_ORDER else len(ALGO_ORDER), label)
 
     return sorted({r.algo for r in runs}, key=rank)
@@ -132,11 +149,9 @@ def table1(runs: list[Run], last: int, out: Path) -> str:
     groups = sorted({r.group for r in runs})
     algos = _algos(runs)
     cells = _cells(runs)
-    header = "| scenario | " + " | ".join(algos) + " |"
-    lines = [header, "|" + "---|" * (len(algos) + 1)]
-    rows_csv = []
+    rows, rows_csv = [], []
     for group in groups:
-        row = [f"{group[0].upper()} r_{group[1]}"]
+        row = []
         for algo in algos:
             chosen = cells.get((group, algo), [])
             per_seed = [statistics.fmean(r.rewards[-last:]) for r in chosen]
@@ -149,8 +164,8 @@ def table1(runs: list[Run], last: int, out: Path) -> str:
                 "std_pooled_episodes": statistics.pstdev(pooled) if pooled else math.nan,
                 "episodes_per_seed": ",".join(str(len(r.rewards)) for r in chosen),
             })
-        lines.append("| " + " | ".join(row) + " |")
-    text = "\n".join(lines) + "\n"
+        rows.append((_setting(group), row))
+    text = _matrix("scenario", algos, rows)
     (out / "table1.md").write_text(text)
     with open(out / "table1.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows_csv[0]) if rows_csv else ["scenario"])
@@ -175,13 +190,13 @@ def paper_comparison(runs: list[Run], last: int, out: Path) -> str | None:
     for group in groups:
         paper = PAPER_TABLE1[group]
         ours = {algo: [statistics.fmean(r.rewards[-last:]) for r in cells[(group, algo)]]
-                for algo in _algos(runs) if (group, algo) in cells and algo.split("[")[0] in paper}
+                for algo in _algos(runs) if (group, algo) in cells and _base(algo) in paper}
         paper_rank = _ranks({algo: mean for algo, (mean, _) in paper.items()})
         our_rank = _ranks({algo: statistics.fmean(v) for algo, v in ours.items()})
         for algo in sorted(paper, key=paper_rank.get):
             mean, std = paper[algo]
-            head = f"| {group[0].upper()} r_{group[1]} | {{}} | {mean:.2f} ± {std:.2f} | {paper_rank[algo]} |"
-            variants = [label for label in ours if label.split("[")[0] == algo]
+            head = f"| {_setting(group)} | {{}} | {mean:.2f} ± {std:.2f} | {paper_rank[algo]} |"
+            variants = [label for label in ours if _base(label) == algo]
             if not variants:
                 lines.append(head.format(algo) + " — | — | — |")
             for label in variants:
@@ -245,10 +260,8 @@ def _reached(summaries: list[dict], level: str) -> str:
     return f"{_fmt(times)} ({len(times)}/{len(summaries)})" if times else f"— (0/{len(summaries)})"
 
 
-def evaluation(runs: list[Run], out: Path) -> str | None:
-    finished = [r for r in runs if r.summary and r.summary.get("eval")]
-    if not finished:
-        return None
+def evaluation(finished: list[Run], out: Path) -> str:
+    """``evaluation.md`` of the runs with a final test evaluation."""
     lines = ["| scenario | algo | seeds | success rate | collision rate | eval reward | last actor: success | wall time (s) "
              "| reached 90 % (s) | reached 95 % (s) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for group in sorted({r.group for r in finished}):
@@ -257,29 +270,28 @@ def evaluation(runs: list[Run], out: Path) -> str | None:
             if summaries:
                 chosen = [s["eval"] for s in summaries]
                 lines.append(
-                    f"| {group[0].upper()} r_{group[1]} | {algo} | {len(chosen)} | {_fmt([c['success_rate'] for c in chosen])} | "
+                    f"| {_setting(group)} | {algo} | {len(chosen)} | {_fmt([c['success_rate'] for c in chosen])} | "
                     f"{_fmt([c['collision_rate'] for c in chosen])} | {_fmt([c['episode_reward'] for c in chosen])} | "
                     f"{_fmt([s.get('eval_last', s['eval'])['success_rate'] for s in summaries])} | "
                     f"{_fmt([s['wall_time_s'] for s in summaries])} | {_reached(summaries, '0.90')} | {_reached(summaries, '0.95')} |"
                 )
     text = "\n".join(lines) + "\n"
     (out / "evaluation.md").write_text(text)
-    (out / "test_metrics.md").write_text(test_metric_tables(finished))
     return text
 
 
 def test_metric_tables(finished: list[Run]) -> str:
     """Test success and collision rates laid out like Table 1 (settings × algorithms)."""
     algos = _algos(finished)
-    parts = []
-    for key, title in (("success_rate", "test success"), ("collision_rate", "test collisions")):
-        lines = [f"| {title} | " + " | ".join(algos) + " |", "|---" * (len(algos) + 1) + "|"]
-        for group in sorted({r.group for r in finished}):
-            cells = [_fmt([r.summary["eval"][key] for r in finished if r.group == group and r.algo == algo])
-                     for algo in algos]
-            lines.append(f"| {group[0].upper()} r_{group[1]} | " + " | ".join(cells) + " |")
-        parts.append("\n".join(lines) + "\n")
-    return "\n".join(parts)
+    groups = sorted({r.group for r in finished})
+    return "\n".join(
+        _matrix(title, algos, [
+            (_setting(group), [_fmt([r.summary["eval"][key] for r in finished if r.group == group and r.algo == algo])
+                               for algo in algos])
+            for group in groups
+        ])
+        for key, title in (("success_rate", "test success"), ("collision_rate", "test collisions"))
+    )
 
 
 def report(root: Path, out: Path | None = None, last: int = 100, window: int = 100) -> str:
@@ -304,9 +316,10 @@ def report(root: Path, out: Path | None = None, last: int = 100, window: int = 1
     if beside:
         text += "\n## Beside the paper's Table 1\n\n" + beside
     learning_curves(used, window, out)
-    ev = evaluation(used, out)
-    if ev:
-        text += "\n## Evaluation\n\n" + ev
+    finished = [r for r in used if r.summary and r.summary.get("eval")]
+    if finished:
+        text += "\n## Evaluation\n\n" + evaluation(finished, out)
+        (out / "test_metrics.md").write_text(test_metric_tables(finished))
     text += "\n" + "\n".join(f"- {n}" for n in notes) + "\n"
     (out / "report.md").write_text(text)
     return text

@@ -85,7 +85,6 @@ def epsilon_mixed_probs(logits: torch.Tensor, eps: torch.Tensor | float) -> torc
     return (1 - eps) * probs + eps / logits.shape[-1]
 
 
-
 # ------------------------------------------------------------- arguments
 VALUE_LOSSES = ("l2", "smooth_l1")
 
@@ -100,6 +99,7 @@ def check_loss_args(*, n_agents, gamma, action_penalty=0.0, value_loss="l2") -> 
         raise ValueError(f"action_penalty={action_penalty!r} is invalid; allowed: a float >= 0")
     if value_loss not in VALUE_LOSSES:
         raise ValueError(f"value_loss={value_loss!r} is invalid; allowed: {', '.join(VALUE_LOSSES)}")
+
 
 # ---------------------------------------------------------------------- masking
 def expand_mask(mask: torch.Tensor, like: torch.Tensor) -> torch.Tensor:

@@ -34,7 +34,6 @@ __all__ = [
 PermutationSampler = Callable[[torch.Size, int, int, torch.device], torch.Tensor]
 
 
-
 def random_permutations(batch_shape, n: int, num: int, device=None) -> torch.Tensor:
     """``num`` uniform random permutations of the ``n`` agents per batch element (global RNG)."""
     return torch.rand(*batch_shape, num, n, device=device).argsort(-1)
