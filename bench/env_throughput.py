@@ -28,7 +28,6 @@ import datetime
 import os
 import platform
 import re
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -36,21 +35,11 @@ from pathlib import Path
 import torch
 
 from code_torchrl.envs import SwarmAvoidanceEnv
+from code_torchrl.evaluate import cpu_model
 
 REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "performance.md"
 SECTION = "## Environment throughput"
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def loadavg() -> str:

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import re
 import sys
 import tempfile
@@ -38,22 +37,12 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from code_torchrl.evaluate import cpu_model  # noqa: E402
 from code_torchrl.export import OnboardActor, export_onnx, export_torchscript, load_torchscript, onnx_session  # noqa: E402
 from code_torchrl.models import GRUActor  # noqa: E402
 from code_torchrl.planners import ActorPolicy, E2CoopPolicy  # noqa: E402
 
 HEADING = "## Reaction time"
-
-
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def make_env(n: int, m: int, batch: int, seed: int, actor=None):
@@ -212,7 +201,7 @@ def main(argv=None) -> None:
         "```bash",
         ".venv/bin/python bench/reaction_time.py " + " ".join(a for a in (argv if argv is not None else sys.argv[1:]) if a),
         "```", "",
-        f"Machine: {cpu_name()}, {os.cpu_count()} logical CPUs shared with other jobs "
+        f"Machine: {cpu_model()}, {os.cpu_count()} logical CPUs shared with other jobs "
         f"(load average {os.getloadavg()[0]:.1f} at the end of the run), torch {torch.__version__}, "
         f"onnxruntime {__import__('onnxruntime').__version__}, one thread. Actor: {source}; "
         f"{len(sequences)} UAV observation sequences from {args.actor_episodes} episodes, replayed {args.repeats}×; "
