@@ -41,6 +41,9 @@ class EnvConfig:
     leave_arena: str = "terminate"
     r_collide: float = -10.0
     r_target: float = 10.0
+    # team reward on the step a UAV leaves the arena; 0 as in the paper (see docs/results.md,
+    # "Beyond the paper", for what it changes on 5U3O and 8U4O)
+    r_exit: float = 0.0
     formation_spacing: float = 30.0
     n_waypoints: int = 3
     path_jitter: float = 20.0

@@ -127,6 +127,7 @@ def scalar_step(env, action: list[float]) -> dict:
     team += env.r_collide * hit + env.r_target * success
     W_, L_ = env.arena
     outside = any(ARR[i] == 0 and not (0 <= PD[4 * i] <= W_ and 0 <= PD[4 * i + 1] <= L_) for i in range(n))
+    team += env.r_exit * outside
 
     # write the state back (the workspace stays the single source of truth)
     ws.PD.view(-1).copy_(f32(PD))

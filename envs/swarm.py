@@ -255,6 +255,7 @@ class SwarmAvoidanceEnv(EnvBase):
         leave_arena: str = "truncate",
         r_collide: float = -10.0,
         r_target: float = 10.0,
+        r_exit: float = 0.0,
         formation_spacing: float = 30.0,
         n_waypoints: int = 3,
         path_jitter: float = 20.0,
@@ -286,6 +287,7 @@ class SwarmAvoidanceEnv(EnvBase):
         _require(leave_arena in LEAVE_ARENA, "leave_arena", leave_arena, " | ".join(LEAVE_ARENA))
         _require(_is_number(r_collide), "r_collide", r_collide, "a finite number")
         _require(_is_number(r_target), "r_target", r_target, "a finite number")
+        _require(_is_number(r_exit), "r_exit", r_exit, "a finite number")
         _require(_is_int(n_waypoints) and n_waypoints >= 1, "n_waypoints", n_waypoints, "an integer >= 1")
         _require(_is_number(path_jitter) and path_jitter >= 0, "path_jitter", path_jitter, "a finite number >= 0")
         _require(_is_number(aim_jitter) and aim_jitter >= 0, "aim_jitter", aim_jitter, "a finite number >= 0")
@@ -308,6 +310,9 @@ class SwarmAvoidanceEnv(EnvBase):
         self.leave_arena = leave_arena
         self._exit_terminates = leave_arena == "terminate"
         self.r_collide, self.r_target = float(r_collide), float(r_target)
+        # added to the team reward on the step a UAV that has not arrived leaves the arena;
+        # 0 (the paper) makes flying out free, which larger swarms learn to exploit
+        self.r_exit = float(r_exit)
         self.scenario_kwargs = dict(
             n_uavs=n_uavs, n_obstacles=n_obstacles, arena_width=float(arena_width), arena_length=float(arena_length),
             uav_speed=float(uav_speed), obstacle_speed=float(obstacle_speed), formation_spacing=float(formation_spacing),
@@ -900,6 +905,8 @@ class SwarmAvoidanceEnv(EnvBase):
         torch.gt(ws.PD_u_xy, ws.ARENA, out=ws.O2)
         ws.O1.add_(ws.O2).mul_(ws.ACTF_1)
         torch.amax(ws.O1_f, 0, out=ws.OUTANY)
+        if self.r_exit:
+            ws.TEAM.add_(ws.OUTANY, alpha=self.r_exit)
         torch.ge(steps, ws.MAXSTEPS, out=ws.TT)
         torch.maximum(ws.TT, ws.OUTANY, out=ws.TT)
         torch.maximum(ws.HIT, ws.SUCC, out=ws.TERM)

@@ -50,6 +50,7 @@ class Reference:
         self.arrived = torch.zeros(B, self.n, dtype=torch.bool)
         self.steps = torch.zeros(B, dtype=torch.long)
         self.coll = torch.zeros(B, dtype=torch.bool)
+        self.exited = torch.zeros(B, dtype=torch.bool)
         self.succ = torch.zeros(B, dtype=torch.bool)
         self.path = torch.zeros(B, self.n)
         self.energy = torch.zeros(B, self.n)
@@ -144,13 +145,14 @@ class Reference:
         self.steps = self.steps + 1
         success = self.arrived.all(1) & ~hit
         core = r.mean(1) if e.reward_mode == "ave" else r.amin(1)
-        team = core + e.r_collide * hit + e.r_target * success
         out_of = ((self.pos < 0) | (self.pos > torch.tensor(e.arena))).any(-1) & ~self.arrived
+        team = core + e.r_collide * hit + e.r_target * success + e.r_exit * out_of.any(1)
         term = hit | success
         trunc = ~term & ((self.steps >= e.max_steps) | out_of.any(1))
         self.min_uo = torch.minimum(self.min_uo, self.smin(d_uo))
         self.min_uu = torch.minimum(self.min_uu, self.smin(d_uu))
         self.coll, self.succ = self.coll | hit, self.succ | success
+        self.exited = self.exited | out_of.any(1)
         self.path = self.path + e.uav_speed * e.dt * active
         self.energy = self.energy + turn.abs()
         self.ep_rew = self.ep_rew + team
@@ -166,12 +168,14 @@ CASES = [
     (2, 0, {}, "follow", 16, 30),  # everybody arrives: hovering, out of the checks
     (1, 1, {"fov_deg": 360.0}, "random", 32, 25),
     (5, 3, {"fov_deg": 120.0, "sensing_range": 60.0}, "random", 32, 25),
+    (2, 1, {"r_exit": -7.0, "arena_width": 120.0}, "random", 48, 30),  # UAVs fly out: the exit penalty
     # B = 1 runs the plain-Python step (envs/_scalar.py): the same physics
     (3, 2, {}, "random", 1, 30),
     (3, 2, {}, "follow", 1, 30),
     (2, 1, {"reward": "min", "reward_direction": "original"}, "mixed", 1, 30),
     (2, 0, {}, "follow", 1, 30),
     (5, 3, {"fov_deg": 120.0, "sensing_range": 60.0}, "random", 1, 25),
+    (2, 1, {"r_exit": -7.0, "arena_width": 120.0}, "random", 1, 30),
 ]
 
 
@@ -219,6 +223,8 @@ def test_matches_reference(n, m, kwargs, policy, B, T):
         assert bool(ref.arrived.all())  # the case exercised arrivals
     if policy == "random" and n > 1 and B > 1:
         assert bool(ref.coll.any())  # ... and collisions
+    if "r_exit" in kwargs:
+        assert bool(ref.exited.any())  # ... and exits, with their penalty
 
 
 @pytest.mark.parametrize("seed", range(8))

@@ -32,3 +32,33 @@ def test_flying_out_ends_the_episode_as_configured(batch, mode, terminated):
 def test_unknown_leave_arena_value_is_rejected():
     with pytest.raises(ValueError, match="leave_arena='bounce' is invalid; allowed: truncate | terminate"):
         SwarmAvoidanceEnv(2, 1, leave_arena="bounce")
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_exit_penalty_is_added_on_the_step_a_uav_flies_out(batch):
+    rewards = {}
+    for r_exit in (0.0, -7.0):
+        env = SwarmAvoidanceEnv(1, 0, batch_size=batch, seed=0, leave_arena="terminate", max_steps=200, r_exit=r_exit)
+        td = env.reset()
+        heading = env.uav_heading
+        heading[:] = torch.pi
+        env.uav_heading = heading
+        env.refresh_derived()
+        trace = []
+        for _ in range(200):
+            td.set(("agents", "action"), torch.zeros(batch, 1, 1))
+            td = env.step(td)
+            trace.append(td["next", "agents", "reward"][:, 0, 0].clone())
+            if td["next", "done"].all():
+                break
+            td = env.step_mdp(td)
+        rewards[r_exit] = torch.stack(trace)
+    free, penalised = rewards[0.0], rewards[-7.0]
+    assert free.shape == penalised.shape  # the same flight
+    torch.testing.assert_close(penalised[:-1], free[:-1])
+    torch.testing.assert_close(penalised[-1], free[-1] - 7.0)
+
+
+def test_non_finite_exit_penalty_is_rejected():
+    with pytest.raises(ValueError, match="r_exit=nan is invalid; allowed: a finite number"):
+        SwarmAvoidanceEnv(2, 1, r_exit=float("nan"))
