@@ -261,6 +261,8 @@ def evaluate_policy(cfg: Any, spec: str, bar: tqdm | None = None) -> tuple[str, 
         "success_rate": float(cat["success"].double().mean()),
         "exit_rate": float((failed & ~ran_out).double().mean()),
         "timeout_rate": float((failed & ran_out).double().mean()),
+        # how far a failing swarm got: the share of UAVs at their target when the episode ended
+        "arrival_rate": float(cat["arrived"].double().mean()),
         "episode_reward_mean": _mean_std(cat["episode_reward"])[0],
         "episode_reward_std": _mean_std(cat["episode_reward"])[1],
         "steps_mean": float(cat["steps"].double().mean()),
@@ -308,8 +310,8 @@ def markdown_table(results: dict[str, dict[str, Any]], scenario: str, reward: st
     lines = [
         f"| {scenario}, r_{reward} | reaction time / decision (ms) | per planning decision (ms) "
         "| energy cost (rad / episode) | d_U2O (m) | d_U2U (m) | collision rate | success rate | episode reward "
-        "| left the arena | timed out |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| left the arena | timed out | UAVs arrived |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for label, r in results.items():
         lines.append(
@@ -317,7 +319,7 @@ def markdown_table(results: dict[str, dict[str, Any]], scenario: str, reward: st
             f"{_ms(r['reaction_ms_planning_mean'], r['reaction_ms_planning_std'])} | "
             f"{r['energy_episode_mean']:.2f} ± {r['energy_episode_std']:.2f} | {r['d_u2o_mean']:.2f} | {r['d_u2u_mean']:.2f} | "
             f"{r['collision_rate']:.0%} | {r['success_rate']:.0%} | {r['episode_reward_mean']:.2f} ± {r['episode_reward_std']:.2f} | "
-            f"{r['exit_rate']:.0%} | {r['timeout_rate']:.0%} |"
+            f"{r['exit_rate']:.0%} | {r['timeout_rate']:.0%} | {r['arrival_rate']:.0%} |"
         )
     return "\n".join(lines) + "\n"
 

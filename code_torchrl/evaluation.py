@@ -90,7 +90,8 @@ def run_episodes(env: EnvBase, policy, seed: int, max_steps: int, *, progress=No
     have finished keep being stepped (their results are frozen) until all are done.
 
     Returns a dict of tensors: the environment's metrics at the first ``done`` (``[E]`` or
-    ``[E, n]``), ``min_dist_u2o_safe``/``min_dist_u2u_safe`` ``[E]`` (minimum over the
+    ``[E, n]``), ``arrived`` ``[E, n]`` (the UAVs at their final target then),
+    ``min_dist_u2o_safe``/``min_dist_u2u_safe`` ``[E]`` (minimum over the
     steps before the colliding step; over all steps for episodes without a collision),
     ``call_s`` ``[T]`` (seconds per policy call), ``decisions`` ``[T]`` (UAV decisions
     produced by each call = envs × UAVs) and ``planned`` ``[T]`` (decisions that needed
@@ -113,6 +114,7 @@ def run_episodes(env: EnvBase, policy, seed: int, max_steps: int, *, progress=No
     safe_uo = torch.full((B,), float("inf"), device=dev)
     safe_uu = torch.full((B,), float("inf"), device=dev)
     final = None
+    arrived = torch.zeros(B, n, dtype=torch.bool, device=dev)
     calls, decisions, planned = [], [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(max_steps):
@@ -136,6 +138,7 @@ def run_episodes(env: EnvBase, policy, seed: int, max_steps: int, *, progress=No
                 final = metrics.clone()
             elif bool(new.any()):
                 final[new] = metrics[new]
+            arrived = torch.where(new[:, None], base.arrived, arrived)
             finished = finished | done
             if progress is not None:
                 progress.update(1)
@@ -145,6 +148,7 @@ def run_episodes(env: EnvBase, policy, seed: int, max_steps: int, *, progress=No
     if not bool(finished.all()):
         raise RuntimeError("evaluation ended before every episode finished; raise max_steps")
     out = {key: final[key] for key in final.keys()}
+    out["arrived"] = arrived
     no_pair = math.hypot(*base.arena)
     out["min_dist_u2o_safe"] = torch.where(torch.isfinite(safe_uo), safe_uo, torch.full_like(safe_uo, no_pair))
     out["min_dist_u2u_safe"] = torch.where(torch.isfinite(safe_uu), safe_uu, torch.full_like(safe_uu, no_pair))

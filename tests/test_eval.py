@@ -56,6 +56,7 @@ def test_two_policies_write_json_and_markdown(tmp_path):
     for row in data["results"].values():  # every episode ends in exactly one of the four ways
         outcomes = row["success_rate"] + row["collision_rate"] + row["exit_rate"] + row["timeout_rate"]
         assert abs(outcomes - 1.0) < 1e-9
+        assert row["success_rate"] <= row["arrival_rate"] <= 1.0  # a success brings every UAV home
     table = (tmp_path / "table.md").read_text().strip().splitlines()
     assert len(table) == 2 + 2 and "reaction time" in table[0] and table[2].startswith("| straight |")
     assert payload["results"].keys() == data["results"].keys()
@@ -64,6 +65,14 @@ def test_two_policies_write_json_and_markdown(tmp_path):
 def test_episodes_cut_by_the_horizon_count_as_timed_out(tmp_path):
     row = run_evaluation(eval_cfg(tmp_path, "env=2u1o", "env.max_steps=3", "policies=[straight]", "episodes=4"))["results"]["straight"]
     assert row["timeout_rate"] == 1.0 and row["exit_rate"] == 0.0 and row["collision_rate"] == 0.0
+    assert row["arrival_rate"] == 0.0  # nobody reaches a target in 3 steps
+
+
+def test_arrival_rate_counts_the_uavs_home_at_the_end(tmp_path):
+    # no obstacles, path following: every UAV arrives in every episode
+    row = run_evaluation(eval_cfg(tmp_path, "env=2u1o", "env.n_obstacles=0", "policies=[straight]",
+                                  "episodes=4"))["results"]["straight"]
+    assert row["success_rate"] == 1.0 and row["arrival_rate"] == 1.0
 
 
 def test_checkpoint_policy_and_batched_episodes_match(tmp_path, checkpoints):
