@@ -1,0 +1,149 @@
+"""How hard the scenarios are for policies that do not learn: straight flight and pure exploration.
+
+``--policy straight``: every UAV follows its pre-planned path
+(``env.path_following_action()``), nobody avoids anything — how often the scenario
+forces an avoidance manoeuvre. ``--policy explore``: the training's exploration at
+ε = 1, a heading change ``N(0, noise_std)`` clamped to [-1, 1] per UAV and step — how long
+the first episodes of training last, i.e. what the replay buffer starts from.
+
+For each scenario the script runs ``--episodes`` seeded episodes in one batch and
+reports, from each environment's first finished episode, the fraction that collide (any
+UAV–obstacle or UAV–UAV pair closer than the safety distance on the swept motion), reach
+every target, leave the arena (a termination under ``leave_arena="terminate"``) or are
+truncated, plus the mean episode length and minimum distances.
+A scenario is ``NxM`` (the environment class's defaults, ``docs/environment.md``) or the
+name of a preset in ``conf/env/`` (``2u1o``, ``3u2o``, ``5u3o``, ``8u4o``: the values
+``code-train env=NAME`` uses, ``leave_arena="terminate"`` included); ``--env KEY=VALUE`` changes an environment argument.
+
+    python bench/scenario_difficulty.py                          # straight flight on 1x1, 2x1, 3x2, 5x3
+    python bench/scenario_difficulty.py --scenarios 3x2 2x0 --episodes 1024
+    python bench/scenario_difficulty.py --policy explore --scenarios 2u1o 3u2o 5u3o 8u4o --episodes 512
+    python bench/scenario_difficulty.py --policy explore --scenarios 8u4o --env formation_spacing=40
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+from code_torchrl.config import EnvConfig
+from code_torchrl.envs import SwarmAvoidanceEnv
+
+PRESETS = Path(__file__).resolve().parents[1] / "conf" / "env"
+POLICIES = ("straight", "explore")
+
+
+def scenario_kwargs(name: str) -> dict[str, Any]:
+    """Environment arguments of ``NxM`` or of the preset ``conf/env/NAME.yaml`` (over ``EnvConfig``'s defaults)."""
+    preset = PRESETS / f"{name.lower()}.yaml"
+    if preset.is_file():
+        values = {**dataclasses.asdict(EnvConfig()), **yaml.safe_load(preset.read_text())}
+        values.pop("name")
+        values["meet_time"] = tuple(values["meet_time"])
+        return values
+    try:
+        n, m = (int(x) for x in name.lower().split("x"))
+    except ValueError:
+        known = ", ".join(sorted(p.stem for p in PRESETS.glob("*.yaml")))
+        raise SystemExit(f"scenario_difficulty: scenario {name!r} is invalid; allowed: NxM (e.g. 3x2) or a preset ({known})")
+    return {"n_uavs": n, "n_obstacles": m}
+
+
+def env_override(text: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--env {text!r} is invalid; allowed: KEY=VALUE, e.g. formation_spacing=40")
+    return key, yaml.safe_load(value)
+
+
+def exploration_action(env: SwarmAvoidanceEnv, noise_std: float, generator: torch.Generator) -> torch.Tensor:
+    shape = (env.batch_size[0], env.n_uavs, 1)
+    return (torch.randn(shape, generator=generator) * noise_std).clamp(-1.0, 1.0)
+
+
+def first_episode_metrics(episodes: int, seed: int, policy: str = "straight", noise_std: float = 0.5,
+                          **env_kwargs: Any) -> dict[str, float]:
+    env = SwarmAvoidanceEnv(batch_size=episodes, seed=seed, **env_kwargs)
+    generator = torch.Generator().manual_seed(seed)
+    act: Callable[[], torch.Tensor] = (env.path_following_action if policy == "straight"
+                                       else lambda: exploration_action(env, noise_std, generator))
+    td = env.reset()
+    result: dict[str, torch.Tensor] = {}
+    finished = torch.zeros(episodes, dtype=torch.bool)
+    for _ in range(env.max_steps):
+        td["agents", "action"] = act()
+        td = env.step(td)
+        nxt = td["next"]
+        done = nxt["done"].squeeze(-1) & ~finished
+        for key in ("collision", "success", "min_dist_u2o", "min_dist_u2u", "steps"):
+            val = nxt["metrics", key]
+            result[key] = torch.where(done, val, result.get(key, torch.zeros_like(val)))
+        trunc = nxt["truncated"].squeeze(-1)
+        result["truncated"] = torch.where(done, trunc, result.get("truncated", torch.zeros_like(trunc)))
+        finished |= done
+        if bool(finished.all()):
+            break
+        td = env.step_mdp(td)
+    if not bool(finished.all()):
+        raise RuntimeError("some episodes did not finish within max_steps")
+    # with leave_arena="terminate" an exit is a termination without collision or success
+    left = ~result["collision"] & ~result["success"] & ~result["truncated"]
+    return {
+        "collision": result["collision"].float().mean().item(),
+        "left": left.float().mean().item(),
+        "success": result["success"].float().mean().item(),
+        "truncated": result["truncated"].float().mean().item(),
+        "steps": result["steps"].float().mean().item(),
+        "min_dist_u2o": result["min_dist_u2o"].mean().item() if env.n_obstacles else float("nan"),
+        "min_dist_u2u": result["min_dist_u2u"].mean().item() if env.n_uavs > 1 else float("nan"),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenarios", nargs="+", default=["1x1", "2x1", "3x2", "5x3"],
+                        help="NxM (UAVs x obstacles, class defaults) or preset names (default: 1x1 2x1 3x2 5x3)")
+    parser.add_argument("--policy", choices=POLICIES, default="straight")
+    parser.add_argument("--noise-std", type=float, default=0.5, help="explore: the exploration noise (exploration.noise_std)")
+    parser.add_argument("--env", type=env_override, action="append", default=[], metavar="KEY=VALUE",
+                        help="an environment argument for every scenario, e.g. formation_spacing=40")
+    parser.add_argument("--episodes", type=int, default=4096)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    if not args.noise_std > 0:
+        parser.error(f"--noise-std={args.noise_std} is invalid; allowed: a number > 0")
+    allowed = set(inspect.signature(SwarmAvoidanceEnv.__init__).parameters) - {"self", "batch_size", "seed", "device"}
+    for key, _ in args.env:
+        if key not in allowed:
+            parser.error(f"--env {key}=... is invalid; allowed keys: {', '.join(sorted(allowed))}")
+    scenarios = [{**scenario_kwargs(name), **dict(args.env)} for name in args.scenarios]
+    torch.set_num_threads(args.threads)
+    what = ("straight flight (path following, no avoidance)" if args.policy == "straight"
+            else f"pure exploration (N(0, {args.noise_std}) heading changes)")
+    extra = "".join(f", {k}={v}" for k, v in args.env)
+    print(f"{what}, {args.episodes} episodes per scenario, seed {args.seed}{extra}\n")
+    print("| scenario | collide | reach all targets | left the arena (terminated) | truncated | mean steps | mean min dist UAV–obstacle (m) | mean min dist UAV–UAV (m) |")
+    print("|---|---|---|---|---|---|---|---|")
+    t0 = time.perf_counter()
+    for kwargs in scenarios:
+        try:
+            r = first_episode_metrics(args.episodes, args.seed, args.policy, args.noise_std, **kwargs)
+        except ValueError as err:  # an out-of-range value, named by the environment
+            raise SystemExit(f"scenario_difficulty: {err}")
+        fmt = lambda v: "–" if v != v else f"{v:.1f}"  # noqa: E731
+        label = f"{kwargs['n_uavs']}U{kwargs['n_obstacles']}O"
+        print(f"| {label} | {r['collision']:.1%} | {r['success']:.1%} | {r['left']:.1%} | {r['truncated']:.1%} | {r['steps']:.1f} | "
+              f"{fmt(r['min_dist_u2o'])} | {fmt(r['min_dist_u2u'])} |")
+    print(f"\n({time.perf_counter() - t0:.1f} s)")
+
+
+if __name__ == "__main__":
+    main()
