@@ -13,7 +13,7 @@ every target, leave the arena (a termination under ``leave_arena="terminate"``) 
 truncated, plus the mean episode length and minimum distances.
 A scenario is ``NxM`` (the environment class's defaults, ``docs/environment.md``) or the
 name of a preset in ``conf/env/`` (``2u1o``, ``3u2o``, ``5u3o``, ``8u4o``: the values
-``code-train env=NAME`` uses, ``leave_arena="terminate"`` included); ``--env KEY=VALUE`` changes an environment argument.
+``code-train env=NAME`` uses, composed by Hydra); ``--env KEY=VALUE`` changes an environment argument.
 
     python bench/scenario_difficulty.py                          # straight flight on 1x1, 2x1, 3x2, 5x3
     python bench/scenario_difficulty.py --scenarios 3x2 2x0 --episodes 1024
@@ -23,31 +23,31 @@ name of a preset in ``conf/env/`` (``2u1o``, ``3u2o``, ``5u3o``, ``8u4o``: the v
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import inspect
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import torch
 import yaml
+from hydra import compose, initialize_config_module
 
-from code_torchrl.config import EnvConfig
+import code_torchrl.conf
+from code_torchrl.config import register_configs
 from code_torchrl.envs import SwarmAvoidanceEnv
+from code_torchrl.models import EpsilonMixExploration
+from code_torchrl.train import env_kwargs
 
-PRESETS = Path(__file__).resolve().parents[1] / "conf" / "env"
+PRESETS = Path(code_torchrl.conf.__file__).parent / "env"
 POLICIES = ("straight", "explore")
 
 
 def scenario_kwargs(name: str) -> dict[str, Any]:
-    """Environment arguments of ``NxM`` or of the preset ``conf/env/NAME.yaml`` (over ``EnvConfig``'s defaults)."""
-    preset = PRESETS / f"{name.lower()}.yaml"
-    if preset.is_file():
-        values = {**dataclasses.asdict(EnvConfig()), **yaml.safe_load(preset.read_text())}
-        values.pop("name")
-        values["meet_time"] = tuple(values["meet_time"])
-        return values
+    """Environment arguments of ``NxM`` (class defaults) or of the preset ``env=NAME``, composed as ``code-train`` does."""
+    if (PRESETS / f"{name.lower()}.yaml").is_file():
+        register_configs()
+        with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
+            return env_kwargs(compose("config", overrides=[f"env={name.lower()}"]))
     try:
         n, m = (int(x) for x in name.lower().split("x"))
     except ValueError:
@@ -63,22 +63,22 @@ def env_override(text: str) -> tuple[str, Any]:
     return key, yaml.safe_load(value)
 
 
-def exploration_action(env: SwarmAvoidanceEnv, noise_std: float, generator: torch.Generator) -> torch.Tensor:
-    shape = (env.batch_size[0], env.n_uavs, 1)
-    return (torch.randn(shape, generator=generator) * noise_std).clamp(-1.0, 1.0)
-
-
 def first_episode_metrics(episodes: int, seed: int, policy: str = "straight", noise_std: float = 0.5,
-                          **env_kwargs: Any) -> dict[str, float]:
-    env = SwarmAvoidanceEnv(batch_size=episodes, seed=seed, **env_kwargs)
-    generator = torch.Generator().manual_seed(seed)
-    act: Callable[[], torch.Tensor] = (env.path_following_action if policy == "straight"
-                                       else lambda: exploration_action(env, noise_std, generator))
+                          **scenario: Any) -> dict[str, float]:
+    env = SwarmAvoidanceEnv(batch_size=episodes, seed=seed, **scenario)
+    # the training's exploration module at eps = 1 on a zero actor output: pure N(0, noise_std), clipped
+    explore = EpsilonMixExploration(eps_init=1.0, eps_end=1.0, noise_std=noise_std)
+    if policy == "explore":
+        torch.manual_seed(seed)  # the module draws from the global generator, as in training
     td = env.reset()
     result: dict[str, torch.Tensor] = {}
     finished = torch.zeros(episodes, dtype=torch.bool)
     for _ in range(env.max_steps):
-        td["agents", "action"] = act()
+        if policy == "straight":
+            td["agents", "action"] = env.path_following_action()
+        else:
+            td["agents", "loc"] = torch.zeros(episodes, env.n_uavs, 1)
+            td = explore(td)
         td = env.step(td)
         nxt = td["next"]
         done = nxt["done"].squeeze(-1) & ~finished

@@ -47,12 +47,17 @@ EPISODE_SCALARS = ("episode_reward", "success", "collision", "min_dist_u2o", "mi
 register_configs()
 
 
-def make_env(cfg: Any, batch_size: int, seed: int, actor=None) -> TransformedEnv:
-    """The scenario of ``cfg.env`` with ``cfg.reward``, plus the recurrent actor's transforms."""
+def env_kwargs(cfg: Any) -> dict[str, Any]:
+    """``SwarmAvoidanceEnv`` keyword arguments of the scenario ``cfg.env`` (the reward mode is ``cfg.reward``)."""
     kwargs = OmegaConf.to_container(cfg.env, resolve=True) if isinstance(cfg.env, DictConfig) else dict(cfg.env)
     kwargs.pop("name", None)
     kwargs["meet_time"] = tuple(kwargs["meet_time"])
-    base = SwarmAvoidanceEnv(batch_size=batch_size, reward=cfg.reward, device=cfg.device, seed=seed, **kwargs)
+    return kwargs
+
+
+def make_env(cfg: Any, batch_size: int, seed: int, actor=None) -> TransformedEnv:
+    """The scenario of ``cfg.env`` with ``cfg.reward``, plus the recurrent actor's transforms."""
+    base = SwarmAvoidanceEnv(batch_size=batch_size, reward=cfg.reward, device=cfg.device, seed=seed, **env_kwargs(cfg))
     transforms = [InitTracker()]
     if actor is not None:
         transforms.append(actor.make_primer())
