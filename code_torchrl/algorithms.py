@@ -26,6 +26,7 @@ from code_torchrl.models import (
     CategoricalGRUActor,
     CentralCritic,
     ComaCritic,
+    CriticEnsemble,
     EgoFrameFeatures,
     EpsilonMixExploration,
     GRUActor,
@@ -143,12 +144,22 @@ def _finish(cfg, actor, exploration, loss, param_groups: dict[str, tuple[list, f
     )
 
 
-def _central_critic(cfg, env: EnvBase) -> CentralCritic:
+def _central_critic(cfg, env: EnvBase) -> CentralCritic | CriticEnsemble:
+    """The joint critic ``f_w(s, o, a)``, or two of them (``algo.twin_critic``)."""
     n, obs_dim, state_dim = _dims(env)
     obs_shape = env.observation_spec["agents", "observation"].shape[2:]
-    features = EgoFrameFeatures(obs_shape) if cfg.algo.critic_features == "ego" else None
-    return CentralCritic(n, obs_dim, state_dim, branch_size=cfg.algo.critic_branch, hidden_size=cfg.algo.critic_hidden,
-                         features=features)
+
+    def one() -> CentralCritic:
+        features = EgoFrameFeatures(obs_shape) if cfg.algo.critic_features == "ego" else None
+        return CentralCritic(n, obs_dim, state_dim, branch_size=cfg.algo.critic_branch,
+                             hidden_size=cfg.algo.critic_hidden, features=features)
+
+    return CriticEnsemble([one(), one()]) if cfg.algo.twin_critic else one()
+
+
+def _td3_options(cfg) -> dict[str, Any]:
+    return dict(target_actor=cfg.algo.target_actor, target_noise=cfg.algo.target_noise,
+                target_noise_clip=cfg.algo.target_noise_clip, lambda_return=cfg.algo.lambda_return)
 
 
 def build_code(cfg, env: EnvBase) -> Learner:
@@ -166,6 +177,8 @@ def build_code(cfg, env: EnvBase) -> Learner:
         sigma=cfg.algo.sigma,
         normalize_advantage=cfg.algo.normalize_advantage and cfg.algo.actor_update == "stochastic",
         action_penalty=cfg.algo.action_penalty,
+        baseline_every=cfg.algo.baseline_every if cfg.algo.actor_update == "dpg" else 1,
+        **_td3_options(cfg),
     )
     return _finish(cfg, actor, exploration, loss)
 
@@ -174,7 +187,7 @@ def build_maddpg(cfg, env: EnvBase) -> Learner:
     """MADDPG: the CoDe framework with the deterministic update and no baseline."""
     actor, exploration = _actor_and_exploration(cfg, env)
     loss = MADDPGLoss(actor, _central_critic(cfg, env), n_agents=_dims(env)[0], gamma=cfg.algo.gamma,
-                      action_penalty=cfg.algo.action_penalty)
+                      action_penalty=cfg.algo.action_penalty, **_td3_options(cfg))
     return _finish(cfg, actor, exploration, loss)
 
 
@@ -246,13 +259,12 @@ def load_actor(checkpoint_path: str, device: str = "cpu", which: str = "best") -
     """
     if which not in ("best", "last"):
         raise ValueError(f"which={which!r} is invalid; allowed: best | last")
-    from omegaconf import OmegaConf
-
     from code_torchrl.checkpoint import load_checkpoint
+    from code_torchrl.config import saved_config
     from code_torchrl.train import make_env
 
     state = load_checkpoint(checkpoint_path, map_location=device)
-    cfg = OmegaConf.create(state["config"])
+    cfg = saved_config(state["config"])  # a checkpoint written before an option existed still loads
     cfg.device = device
     learner = build_learner(cfg, make_env(cfg, 1, 0))
     learner.load_state_dict(state["learner"])

@@ -39,6 +39,11 @@ class EnvConfig:
     # bootstrap through the exit as if the mission went on, and policies learn to fly out
     # past their targets (docs/results.md); the environment class keeps "truncate".
     leave_arena: str = "terminate"
+    # the objective (docs/environment.md, "Rewards"); the class defaults are the paper's
+    timeout: str = "truncate"
+    absorbing_success: bool = False
+    r_energy: float = 0.0
+    observe_time: bool = False
     r_collide: float = -10.0
     r_target: float = 10.0
     # team reward on the step a UAV leaves the arena; 0 as in the paper (see docs/results.md,
@@ -64,6 +69,16 @@ class AlgoConfig:
     num_samples: int = 10
     sigma: float = 0.2
     normalize_advantage: bool = True  # stochastic actor update only (with dpg it would only rescale)
+    # TD3's stabilisers for the centralised-critic learners (code, naive_default, maddpg);
+    # the paper has none of them (conf/experiment/*.yaml of its reproduction switch them off)
+    target_actor: bool = True
+    twin_critic: bool = True
+    target_noise: float = 0.2
+    target_noise_clip: float = 0.5
+    lambda_return: float = 0.0  # critic targets: 0 = one-step TD (the paper), else lambda-returns
+    # under dpg the baseline does not enter the gradient: it is computed (and logged) on every
+    # k-th update only; the stochastic update computes it on every update
+    baseline_every: int = 10
     # shared by all
     gamma: float = 0.99
     tau: float = 0.01
@@ -134,6 +149,19 @@ class Config:
     run_dir: str = "."
 
 
+#: What a run saved before an option existed was trained with, where the option's default differs.
+PRE_OPTION_VALUES: dict[str, dict[str, Any]] = {
+    "algo": {"target_actor": False, "twin_critic": False, "target_noise": 0.0, "baseline_every": 1},
+}
+
+
+def saved_config(saved: dict[str, Any]) -> Any:
+    """A run's saved config on the schema: keys it lacks get the values it was trained with."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.merge(OmegaConf.structured(Config), PRE_OPTION_VALUES, saved)
+
+
 def register_configs() -> None:
     """Register the schema so ``conf/config.yaml`` can extend it (``defaults: [schema]``)."""
     cs = ConfigStore.instance()
@@ -183,6 +211,10 @@ def validate(cfg: Any) -> None:
     _check(cfg.exploration.noise_std >= 0, "exploration.noise_std", cfg.exploration.noise_std, ">= 0")
     _check(cfg.train.collector_workers >= 0 and (cfg.train.collector_workers == 0 or cfg.train.num_envs % cfg.train.collector_workers == 0),
            "train.collector_workers", cfg.train.collector_workers, ">= 0 and dividing train.num_envs")
+    _check(cfg.algo.baseline_every >= 1, "algo.baseline_every", cfg.algo.baseline_every, ">= 1")
+    _check(0.0 <= cfg.algo.lambda_return <= 1.0, "algo.lambda_return", cfg.algo.lambda_return, "[0, 1]")
+    _check(cfg.algo.target_noise >= 0, "algo.target_noise", cfg.algo.target_noise, ">= 0 (0 = no smoothing)")
+    _check(cfg.algo.target_noise_clip > 0, "algo.target_noise_clip", cfg.algo.target_noise_clip, "> 0")
     _check(cfg.train.warmup_episodes >= 0, "train.warmup_episodes", cfg.train.warmup_episodes, ">= 0")
     _check(cfg.train.time_budget_s >= 0, "train.time_budget_s", cfg.train.time_budget_s, ">= 0 (0 = no limit)")
     _check(not (cfg.train.resume and cfg.train.overwrite), "train.resume/overwrite", (True, True), "at most one of them true")

@@ -492,6 +492,26 @@ class CentralCritic(nn.Module):
         return _joint_head(self.joint, self.out, embeddings, self.branch_size)
 
 
+class CriticEnsemble(nn.Module):
+    """``k`` independently initialised critics on the same inputs (TD3's twin critics for ``k = 2``).
+
+    ``forward(*inputs, member=None) -> [*, k]``, one column per member, or ``[*, 1]`` of
+    one member; losses read ``n_members`` to take the minimum in their TD targets.
+    """
+
+    def __init__(self, critics: Sequence[nn.Module]):
+        super().__init__()
+        if len(critics) < 1:
+            raise ValueError("CriticEnsemble needs at least one critic")
+        self.members = nn.ModuleList(critics)
+        self.n_members = len(self.members)
+
+    def forward(self, *inputs, member: int | None = None) -> torch.Tensor:
+        if member is not None:
+            return self.members[member](*inputs)
+        return torch.cat([critic(*inputs) for critic in self.members], -1)
+
+
 def _joint_head(joint: nn.Linear, out: nn.Linear, embeddings: Sequence[torch.Tensor], branch_size: int,
                 chunk_rows: int = 4096) -> torch.Tensor:
     """``out(relu(joint(cat(embeddings))))`` with a fast path for counterfactual batches.

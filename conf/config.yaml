@@ -2,6 +2,7 @@
 defaults:
   - schema
   - env: 2u1o
+  - objective: mission   # mission | paper (conf/objective/)
   - algo: code
   - _self_
 

@@ -3,6 +3,7 @@
 defaults:
   - eval_schema
   - env: 3u2o
+  - objective: mission   # the rewards of the episodes reported (conf/objective/)
   - _self_
 
 # planner names (e2coop | orca | apf | straight | random) or code-train checkpoint paths

@@ -32,8 +32,11 @@ def bools(values: list[bool]) -> torch.Tensor:
     return torch.frombuffer(bytearray(values), dtype=torch.bool)
 
 
-def scalar_step(env, action: list[float]) -> dict:
-    """Advance ``env`` (B = 1) by one step with the clamped per-UAV ``action``; return the outputs."""
+def scalar_step(env, action: list[float], steps: int) -> dict:
+    """Advance ``env`` (B = 1) by one step with the clamped per-UAV ``action``; return the outputs.
+
+    ``steps`` counts the steps of the episode including this one.
+    """
     ws = env._ws
     n, m, W = env.n_uavs, env.n_obstacles, env.n_waypoints
     V = n + m
@@ -96,7 +99,7 @@ def scalar_step(env, action: list[float]) -> dict:
             ri = (rx * hx + ry * hy) / max(math.sqrt(rx * rx + ry * ry), 1e-6)
         else:
             ri = hx * CUR[4 * i + 2] + hy * CUR[4 * i + 3]
-        r.append(1.0 if ARR[i] > 0 else ri)
+        r.append((1.0 if ARR[i] > 0 else ri) - env.r_energy * abs(turn[i]))
     team = sum(r) / n if env.reward_mode == "ave" else min(r)
 
     # waypoints, arrival, the move
@@ -125,6 +128,8 @@ def scalar_step(env, action: list[float]) -> dict:
 
     success = all(x > 0 for x in ARR) and not hit
     team += env.r_collide * hit + env.r_target * success
+    if env.absorbing_success and success:
+        team += env.max_steps - steps
     W_, L_ = env.arena
     outside = any(ARR[i] == 0 and not (0 <= PD[4 * i] <= W_ and 0 <= PD[4 * i + 1] <= L_) for i in range(n))
     team += env.r_exit * outside
@@ -171,6 +176,8 @@ def scalar_step(env, action: list[float]) -> dict:
     for j in range(n, V):
         state += [PD[4 * j] * inv_w, PD[4 * j + 1] * inv_l]
     state += ws.ST_vel_o.view(-1).tolist()
+    if env.observe_time:
+        state.append(1.0 - steps / env.max_steps)
     return {
         "obs": obs, "vis": vis, "state": state, "r": r, "team": team, "hit": hit, "success": success,
         "outside": outside, "min_uu": min_uu, "min_uo": min_uo, "sdt": sdt, "turn": [abs(t) for t in turn],

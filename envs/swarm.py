@@ -54,6 +54,7 @@ from .scenario import sample_scenarios
 REWARD_MODES = ("ave", "min")
 REWARD_DIRECTIONS = ("target", "original")
 LEAVE_ARENA = ("truncate", "terminate")
+TIMEOUTS = ("truncate", "terminate")
 METRIC_KEYS = ("min_dist_u2o", "min_dist_u2u", "collision", "success", "path_length", "energy", "episode_reward", "steps")
 
 _TWO_PI = 2 * math.pi
@@ -85,10 +86,10 @@ class _Workspace:
     """
 
     def __init__(self, n: int, m: int, W: int, B: int, device: torch.device, *, arena: tuple[float, float],
-                 consts: dict[str, float]) -> None:
+                 consts: dict[str, float], time_row: bool = False) -> None:
         V = n + m
         K = V - 1  # other objects seen by each UAV
-        S = 6 * n + 4 * m
+        S = 6 * n + 4 * m + int(time_row)
         f32 = dict(dtype=torch.float32, device=device)
         z = lambda *s: torch.zeros(*s, **f32)  # noqa: E731
         self.c = {k: torch.tensor(v, **f32) for k, v in consts.items()}
@@ -204,7 +205,8 @@ class _Workspace:
         self.ST_vel_u = self.ST[2 * n: 4 * n].view(n, 2, B)
         self.ST_tgt = self.ST[4 * n: 6 * n].view(n, 2, B)
         self.ST_pos_o = self.ST[6 * n: 6 * n + 2 * m].view(m, 2, B)
-        self.ST_vel_o = self.ST[6 * n + 2 * m:].view(m, 2, B)
+        self.ST_vel_o = self.ST[6 * n + 2 * m: 6 * n + 4 * m].view(m, 2, B)
+        self.ST_time = self.ST[6 * n + 4 * m] if time_row else None  # [B] share of the horizon left
         self.ST_T = self.ST.t()
 
 
@@ -253,6 +255,10 @@ class SwarmAvoidanceEnv(EnvBase):
         reward: str = "ave",
         reward_direction: str = "target",
         leave_arena: str = "truncate",
+        timeout: str = "truncate",
+        absorbing_success: bool = False,
+        r_energy: float = 0.0,
+        observe_time: bool = False,
         r_collide: float = -10.0,
         r_target: float = 10.0,
         r_exit: float = 0.0,
@@ -285,6 +291,10 @@ class SwarmAvoidanceEnv(EnvBase):
         _require(reward in REWARD_MODES, "reward", reward, " | ".join(REWARD_MODES))
         _require(reward_direction in REWARD_DIRECTIONS, "reward_direction", reward_direction, " | ".join(REWARD_DIRECTIONS))
         _require(leave_arena in LEAVE_ARENA, "leave_arena", leave_arena, " | ".join(LEAVE_ARENA))
+        _require(timeout in TIMEOUTS, "timeout", timeout, " | ".join(TIMEOUTS))
+        _require(isinstance(absorbing_success, bool), "absorbing_success", absorbing_success, "true | false")
+        _require(_is_number(r_energy) and r_energy >= 0, "r_energy", r_energy, "a finite number >= 0")
+        _require(isinstance(observe_time, bool), "observe_time", observe_time, "true | false")
         _require(_is_number(r_collide), "r_collide", r_collide, "a finite number")
         _require(_is_number(r_target), "r_target", r_target, "a finite number")
         _require(_is_number(r_exit), "r_exit", r_exit, "a finite number")
@@ -309,6 +319,17 @@ class SwarmAvoidanceEnv(EnvBase):
         # episode is cut) or as a termination (a failed mission: nothing to bootstrap)
         self.leave_arena = leave_arena
         self._exit_terminates = leave_arena == "terminate"
+        # the horizon: "truncate" cuts the episode (TD targets bootstrap through it, as if the
+        # mission went on); "terminate" makes running out of time a failed mission
+        self.timeout = timeout
+        self._timeout_terminates = timeout == "terminate"
+        # on the success step, the reward the arrived swarm would collect (1 per step) up to
+        # the horizon: finishing early is then never worth less than flying on
+        self.absorbing_success = absorbing_success
+        # each UAV's reward pays r_energy per radian of heading change (the energy cost E_n)
+        self.r_energy = float(r_energy)
+        # "state" ends with the share of the horizon left, so a critic can value the time limit
+        self.observe_time = observe_time
         self.r_collide, self.r_target = float(r_collide), float(r_target)
         # added to the team reward on the step a UAV that has not arrived leaves the arena;
         # 0 (the paper) makes flying out free, which larger swarms learn to exploit
@@ -321,7 +342,7 @@ class SwarmAvoidanceEnv(EnvBase):
         )
         self.n_waypoints = n_waypoints
         self.record_trajectories = record_trajectories
-        self.state_dim = 6 * n_uavs + 4 * n_obstacles
+        self.state_dim = 6 * n_uavs + 4 * n_obstacles + int(observe_time)
         self._cos_half_fov = math.cos(math.radians(min(fov_deg, 359.999) / 2)) if fov_deg < 360 else -2.0
         self._use_fov = fov_deg < 360
         self._no_pair = math.hypot(*self.arena)  # reported min distance when no pair exists
@@ -398,7 +419,8 @@ class SwarmAvoidanceEnv(EnvBase):
             target_r2=self.target_radius ** 2, r_collide=self.r_collide, r_target=self.r_target, inv_n=1.0 / n,
             zero=0.0, one=1.0, half=0.5, two_pi=_TWO_PI, max_steps=float(self.max_steps),
         )
-        self._ws = ws = _Workspace(n, self.n_obstacles, self.n_waypoints, B, dev, arena=self.arena, consts=consts)
+        self._ws = ws = _Workspace(n, self.n_obstacles, self.n_waypoints, B, dev, arena=self.arena, consts=consts,
+                                   time_row=self.observe_time)
         ws.THR2.copy_(torch.tensor([[self.d_v2v ** 2], [self.d_obs ** 2]]))
         self._refresh_arrival_tables()
         # running metrics (a plain dict, so updating them costs no Module attribute
@@ -631,6 +653,8 @@ class SwarmAvoidanceEnv(EnvBase):
         torch.mul(ws.PD_t_xy, ws.INV_SCALE, out=ws.ST_tgt)
         torch.mul(ws.PD_o_xy, ws.INV_SCALE, out=ws.ST_pos_o)
         torch.mul(ws.HU, ws.ACTF_1, out=ws.ST_vel_u)
+        if ws.ST_time is not None:
+            torch.mul(self._metric["steps"], -1.0 / self.max_steps, out=ws.ST_time).add_(c["one"])
         ws.OB_pos.copy_(ws.ST_pos_u)
         ws.OB_vel.copy_(ws.ST_vel_u)
         torch.sub(ws.ST_tgt, ws.ST_pos_u, out=ws.OB_tgt)
@@ -775,7 +799,6 @@ class SwarmAvoidanceEnv(EnvBase):
         if not all(math.isfinite(x) for x in a):
             raise ValueError("SwarmAvoidanceEnv.step: action contains NaN or inf; allowed: finite values in [-1, 1]")
         a = [1.0 if x > 1.0 else (-1.0 if x < -1.0 else x) for x in a]  # documented clamp
-        o = scalar_step(self, a)
         met = self._metric
         cached = self._py_metric
         if cached is not None and cached[0] is met:  # the values this path wrote last step
@@ -784,15 +807,17 @@ class SwarmAvoidanceEnv(EnvBase):
             path0, energy0 = met["path_length"].view(-1).tolist(), met["energy"].view(-1).tolist()
             ep0, uu0, uo0 = met["episode_reward"].item(), met["min_dist_u2u"].item(), met["min_dist_u2o"].item()
             steps0, coll0, succ0 = met["steps"].item(), bool(met["collision"].item()), bool(met["success"].item())
+        steps = steps0 + 1
+        o = scalar_step(self, a, steps)
         path = [p + d for p, d in zip(path0, o["sdt"])]
         energy = [e + d for e, d in zip(energy0, o["turn"])]
         ep_rew = ep0 + o["team"]
         no_pair = self._no_pair
         mind_uu = min(uu0, math.sqrt(o["min_uu"]) if o["min_uu"] < math.inf else no_pair)
         mind_uo = min(uo0, math.sqrt(o["min_uo"]) if o["min_uo"] < math.inf else no_pair)
-        steps = steps0 + 1
-        term = o["hit"] or o["success"] or (self._exit_terminates and o["outside"])
-        trunc = not term and (steps >= self.max_steps or o["outside"])
+        timed_out = steps >= self.max_steps
+        term = o["hit"] or o["success"] or (self._exit_terminates and o["outside"]) or (self._timeout_terminates and timed_out)
+        trunc = not term and (timed_out or o["outside"])
         coll, succ = coll0 or o["hit"], succ0 or o["success"]
         flat = f32(o["obs"] + o["state"] + o["r"] + [o["team"]] * n + path + energy + [ep_rew, mind_uu, mind_uo])
         obs, state, ri, team, pl, en, er, muu, muo = (flat.as_strided(*spec) for spec in self._scalar_views[0])
@@ -870,6 +895,9 @@ class SwarmAvoidanceEnv(EnvBase):
             torch.mul(ws.HU, ws.PDIR, out=ws.V2)
             torch.add(ws.V2_x, ws.V2_y, out=ws.RI)
         torch.addcmul(ws.ARRF, ws.RI, ws.ACTF, out=ws.RI)  # arrived UAVs score 1
+        torch.abs(ws.TURN, out=ws.ABST)  # (arrived UAVs do not turn)
+        if self.r_energy:
+            ws.RI.sub_(ws.ABST, alpha=self.r_energy)
         if self.reward_mode == "ave":
             torch.sum(ws.RI, 0, out=ws.TEAM).mul_(c["inv_n"])
         else:
@@ -878,7 +906,6 @@ class SwarmAvoidanceEnv(EnvBase):
         # metrics that use this step's motion (before the arrival tables change)
         met = self._metric
         path_length = met["path_length"] + ws.SDT_T
-        torch.abs(ws.TURN, out=ws.ABST)
         energy = met["energy"] + ws.ABST_T
 
         # waypoints: an intermediate one counts when passed, the final target within the radius
@@ -901,6 +928,8 @@ class SwarmAvoidanceEnv(EnvBase):
         torch.amin(ws.ARRF, 0, out=ws.ALLARR)
         torch.gt(ws.ALLARR, ws.HIT, out=ws.SUCC)  # all arrived and no collision
         ws.TEAM.add_(ws.HIT, alpha=self.r_collide).add_(ws.SUCC, alpha=self.r_target)
+        if self.absorbing_success:
+            ws.TEAM.addcmul_(ws.SUCC, torch.sub(ws.MAXSTEPS, steps))
         torch.lt(ws.PD_u_xy, c["zero"], out=ws.O1)
         torch.gt(ws.PD_u_xy, ws.ARENA, out=ws.O2)
         ws.O1.add_(ws.O2).mul_(ws.ACTF_1)
@@ -908,8 +937,10 @@ class SwarmAvoidanceEnv(EnvBase):
         if self.r_exit:
             ws.TEAM.add_(ws.OUTANY, alpha=self.r_exit)
         torch.ge(steps, ws.MAXSTEPS, out=ws.TT)
-        torch.maximum(ws.TT, ws.OUTANY, out=ws.TT)
         torch.maximum(ws.HIT, ws.SUCC, out=ws.TERM)
+        if self._timeout_terminates:
+            torch.maximum(ws.TERM, ws.TT, out=ws.TERM)
+        torch.maximum(ws.TT, ws.OUTANY, out=ws.TT)
         if self._exit_terminates:
             torch.maximum(ws.TERM, ws.OUTANY, out=ws.TERM)
         terminated = torch.gt(ws.TERM_1, c["half"])

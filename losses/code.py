@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -19,7 +20,9 @@ from .common import (
     default_action_variants,
     masked_mean,
     masked_std,
+    pad_valid,
     replace_agent_actions,
+    td_lambda_targets,
     td_target,
     uniform_action_sampler,
 )
@@ -27,6 +30,16 @@ from .common import (
 __all__ = ["CoDeLoss"]
 
 _BASELINES = ("counterfactual", "default_action")
+
+
+def _default_forward_calls(state_dict, prefix, *args) -> None:
+    """Checkpoints written before the call counter existed load with it at 0."""
+    state_dict.setdefault(prefix + "forward_calls", torch.zeros((), dtype=torch.long))
+
+
+def _bound(value: float | Sequence[float]) -> float | torch.Tensor:
+    """An action bound as ``torch.clamp`` takes it (a float, or a tensor over the components)."""
+    return float(value) if isinstance(value, (int, float)) else torch.as_tensor(value, dtype=torch.float32)
 _ACTOR_UPDATES = ("dpg", "stochastic")
 
 
@@ -109,6 +122,22 @@ class CoDeLoss(EpisodeLoss):
             torch RNG.
         separate_losses: if ``True``, parameters shared by actor and critic are trained
             by the actor loss only (as in TorchRL's DDPG).
+        target_actor: keep target actor parameters (``target_actor_network_params``,
+            moved by the same ``SoftUpdate``) and take the TD target's next action from
+            them, as DDPG/TD3 do; ``False`` is the paper's (the current actor, detached).
+        target_noise, target_noise_clip: TD3's target-policy smoothing: clipped Gaussian
+            noise on the TD target's next action (0 = none).
+        lambda_return: critic targets are lambda-returns over the replayed episode
+            (``0``: one-step TD, the paper's; ``1``: the discounted return, bootstrapped
+            only at truncation). Replayed actions come from older policies, so
+            ``lambda > 0`` trades this off-policy bias for faster propagation of the
+            terminal rewards (as n-step returns do in D4PG/Ape-X).
+        baseline_every: with ``"dpg"``, compute the baseline (a diagnostic there) on every
+            ``k``-th call only; the other calls output no ``baseline`` / ``advantage_*``.
+
+    A critic with several output columns (:class:`code_torchrl.models.CriticEnsemble`,
+    e.g. TD3's twin critics) is trained member by member on the target
+    ``r + gamma min_k Qbar_k``; the actor update and the baseline use member 0.
 
     Output keys: ``loss_actor``, ``loss_value`` and detached diagnostics ``q_tot``
     (mean ``Q(s, o, a)``), ``baseline`` (mean ``b_i``), ``advantage_mean``,
@@ -144,6 +173,11 @@ class CoDeLoss(EpisodeLoss):
         action_high: float | Sequence[float] = 1.0,
         action_sampler: ActionSampler | None = None,
         separate_losses: bool = False,
+        target_actor: bool = False,
+        target_noise: float = 0.0,
+        target_noise_clip: float = 0.5,
+        baseline_every: int = 1,
+        lambda_return: float = 0.0,
     ):
         if baseline not in _BASELINES:
             raise ValueError(f"baseline={baseline!r} is invalid; allowed: {', '.join(_BASELINES)}")
@@ -154,6 +188,19 @@ class CoDeLoss(EpisodeLoss):
             raise ValueError(f"num_samples={num_samples!r} is invalid; allowed: an int >= 1")
         if not sigma > 0.0:
             raise ValueError(f"sigma={sigma!r} is invalid; allowed: a float > 0")
+        if not (math.isfinite(target_noise) and target_noise >= 0.0):
+            raise ValueError(f"target_noise={target_noise!r} is invalid; allowed: a float >= 0")
+        if not (math.isfinite(target_noise_clip) and target_noise_clip > 0.0):
+            raise ValueError(f"target_noise_clip={target_noise_clip!r} is invalid; allowed: a float > 0")
+        if not 0.0 <= lambda_return <= 1.0:
+            raise ValueError(f"lambda_return={lambda_return!r} is invalid; allowed: a float in [0, 1]")
+        if not isinstance(baseline_every, int) or baseline_every < 1:
+            raise ValueError(f"baseline_every={baseline_every!r} is invalid; allowed: an int >= 1")
+        if baseline_every > 1 and actor_update != "dpg":
+            raise ValueError(
+                f"baseline_every={baseline_every} is invalid with actor_update={actor_update!r}; the stochastic "
+                "update needs the baseline on every step (allowed: 1)"
+            )
         if normalize_advantage and actor_update != "stochastic":
             raise ValueError(
                 f"normalize_advantage=True is invalid with actor_update={actor_update!r}; allowed only with 'stochastic'"
@@ -170,8 +217,21 @@ class CoDeLoss(EpisodeLoss):
         self.value_loss_type = value_loss
         self.uses_state = bool(use_state)
         self.action_sampler = action_sampler or uniform_action_sampler(action_low, action_high)
+        self.action_low, self.action_high = _bound(action_low), _bound(action_high)
+        self.use_target_actor = bool(target_actor)
+        self.target_noise, self.target_noise_clip = float(target_noise), float(target_noise_clip)
+        # a critic ensemble (models.CriticEnsemble, TD3's twin critics) answers with one
+        # column per member: TD targets take their minimum, everything else member 0
+        self.n_critics = int(getattr(critic, "n_members", 1))
+        # under "dpg" the baseline does not enter the gradient: computing it on every k-th
+        # call only keeps it as a logged diagnostic. The call counter is saved with the loss
+        # so that a resumed run draws the same baseline samples as an uninterrupted one.
+        self.baseline_every = baseline_every
+        self.lambda_return = float(lambda_return)
+        self.register_buffer("forward_calls", torch.zeros((), dtype=torch.long))
+        self._register_load_state_dict_pre_hook(_default_forward_calls)
 
-        self.convert_to_functional(actor, "actor_network", create_target_params=False)
+        self.convert_to_functional(actor, "actor_network", create_target_params=self.use_target_actor)
         policy_params = list(actor.parameters()) if separate_losses else None
         self.convert_to_functional(
             critic, "value_network", create_target_params=True, compare_against=policy_params
@@ -183,10 +243,28 @@ class CoDeLoss(EpisodeLoss):
     def _cached_detached_value_params(self):
         return self.value_network_params.detach()
 
-    def _critic(self, params, state, obs, action, mask=None) -> torch.Tensor:
-        """Critic with the given parameters; returns ``[*]`` (last singleton dim dropped)."""
+    def _critic(self, params, state, obs, action, mask=None, every_member: bool = False) -> torch.Tensor:
+        """Critic with the given parameters: ``[*]``, or ``[*, k]`` for all ``k`` ensemble members."""
         with params.to_module(self.value_network, preserve_module_state=False):
-            return self.value_network(state, obs, action, mask).squeeze(-1)
+            if self.n_critics == 1:
+                q = self.value_network(state, obs, action, mask)
+                return q if every_member else q.squeeze(-1)
+            if every_member:
+                return self.value_network(state, obs, action, mask)
+            return self.value_network(state, obs, action, mask, member=0).squeeze(-1)
+
+    def _next_actions(self, batch: EpisodeBatch, next_loc: torch.Tensor) -> torch.Tensor:
+        """The next joint action of the TD target: the target actor's if kept, optionally smoothed (TD3)."""
+        with torch.no_grad():
+            if self.use_target_actor:
+                rollout = self.actor_rollout(batch, self.target_actor_network_params)
+                next_loc = batch.valid(rollout[:, 1:])
+            if self.target_noise:
+                noise = (torch.randn_like(next_loc) * self.target_noise).clamp(-self.target_noise_clip,
+                                                                               self.target_noise_clip)
+                low, high = (b.to(next_loc) if isinstance(b, torch.Tensor) else b for b in (self.action_low, self.action_high))
+                next_loc = torch.clamp(next_loc + noise, low, high)
+        return next_loc
 
     def compute_baseline(
         self,
@@ -222,36 +300,51 @@ class CoDeLoss(EpisodeLoss):
 
     # ----------------------------------------------------------------- loss
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        batch = self.checked_batch(tensordict, scalar_actions=False)
-        batch, loc, next_loc = self.compact_with_actor(batch)  # [N] valid steps: the critics never see padding
+        padded = self.checked_batch(tensordict, scalar_actions=False)
+        batch, loc, next_loc = self.compact_with_actor(padded)  # [N] valid steps: the critics never see padding
+        next_loc = self._next_actions(padded, next_loc)
         obs_j, next_obs_j = batch.joint_observation(), batch.joint_next_observation()
 
-        loss_value, q, td_abs = self._value_loss(batch, obs_j, next_obs_j, next_loc)
-        b = self.compute_baseline(batch.state, obs_j, batch.action)
+        loss_value, q, td_abs = self._value_loss(batch, obs_j, next_obs_j, next_loc, padded)
+        with_baseline = int(self.forward_calls) % self.baseline_every == 0
+        self.forward_calls += 1
+        if with_baseline:
+            b = self.compute_baseline(batch.state, obs_j, batch.action)
+        else:  # (dpg only) the same gradient; the diagnostics below are left out
+            b = batch.action.new_zeros(batch.action.shape[: obs_j.ndim])
         loss_actor, adv = self._actor_loss(batch, obs_j, loc, q.detach(), b)
 
         mask = batch.mask
         with torch.no_grad():
-            out = {
-                "q_tot": masked_mean(q.detach(), mask),
-                "baseline": masked_mean(b, mask),
-                "advantage_mean": masked_mean(adv.detach(), mask),
-                "advantage_std": masked_std(adv.detach(), mask),
-                "td_error": td_abs,
-            }
+            out = {"q_tot": masked_mean(q.detach(), mask), "td_error": td_abs}
+            if with_baseline:
+                out.update({
+                    "baseline": masked_mean(b, mask),
+                    "advantage_mean": masked_mean(adv.detach(), mask),
+                    "advantage_std": masked_std(adv.detach(), mask),
+                })
         return TensorDict({"loss_actor": loss_actor, "loss_value": loss_value, **out}, batch_size=[])
 
-    def _value_loss(self, batch: EpisodeBatch, obs_j, next_obs_j, next_loc):
-        q = self._critic(self.value_network_params, batch.state, obs_j, batch.action)  # [E, T]
+    def _value_loss(self, batch: EpisodeBatch, obs_j, next_obs_j, next_loc, padded: EpisodeBatch):
+        q_all = self._critic(self.value_network_params, batch.state, obs_j, batch.action, every_member=True)  # [N, k]
         with torch.no_grad():
-            q_next = self._critic(self.target_value_network_params, batch.next_state, next_obs_j, next_loc)
-            y = td_target(batch.reward, batch.terminated, q_next, self.gamma)
+            q_next = self._critic(self.target_value_network_params, batch.next_state, next_obs_j, next_loc,
+                                  every_member=True).amin(-1)  # clipped double Q with an ensemble
+            if self.lambda_return:
+                # lambda-returns along each padded episode (the replayed actions' rewards, bootstrapped
+                # by the target critic at every step), back on the valid steps
+                y = td_lambda_targets(padded.reward, padded.terminated, padded.mask, pad_valid(q_next, padded.mask),
+                                      self.gamma, self.lambda_return)
+                y = padded.valid(y).unsqueeze(-1)
+            else:
+                y = td_target(batch.reward, batch.terminated, q_next, self.gamma).unsqueeze(-1)
         if self.value_loss_type == "l2":
-            err = (q - y).pow(2)
+            err = (q_all - y).pow(2)
         else:
-            err = F.smooth_l1_loss(q, y, reduction="none")
-        loss = masked_mean(err, batch.mask)
-        td_abs = masked_mean((q - y).detach().abs(), batch.mask)
+            err = F.smooth_l1_loss(q_all, y.expand_as(q_all), reduction="none")
+        loss = masked_mean(err.sum(-1), batch.mask)  # each member fits the same target
+        q = q_all[..., 0]
+        td_abs = masked_mean((q - y[..., 0]).detach().abs(), batch.mask)
         return loss, q, td_abs
 
     def _actor_loss(self, batch: EpisodeBatch, obs_j, loc, q_tot, b):

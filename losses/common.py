@@ -516,14 +516,14 @@ class EpisodeLoss(LossModule):
         )
 
     # ----------------------------------------------------------------- actor
-    def actor_rollout(self, batch: EpisodeBatch) -> torch.Tensor:
+    def actor_rollout(self, batch: EpisodeBatch, params: TensorDictBase | None = None) -> torch.Tensor:
         """Deterministic actor outputs over ``T + 1`` steps: ``[E, T + 1, n]`` (with gradient).
 
         Index ``t < T`` is ``pi(tau_t)``; index ``t + 1`` is the action at
         ``next.observation[t]``. Uses ``self.actor_network`` with ``self.actor_network_params``.
         For vector actions (``batch.vector_actions``) the output is ``[E, T + 1, n, d]``.
         """
-        loc = self.actor_outputs(batch, self.tensor_keys.loc)
+        loc = self.actor_outputs(batch, self.tensor_keys.loc, params)
         E, T1, n = loc.shape[:3]
         d = math.prod(loc.shape[3:])
         if d != batch.action_dim:
@@ -560,21 +560,21 @@ class EpisodeLoss(LossModule):
         loc, next_loc = batch.valid(loc_all[:, :-1]), batch.valid(loc_all[:, 1:]).detach()
         return batch.compact(), loc, next_loc
 
-    def actor_outputs(self, batch: EpisodeBatch, out_key: NestedKey) -> torch.Tensor:
+    def actor_outputs(self, batch: EpisodeBatch, out_key: NestedKey, params: TensorDictBase | None = None) -> torch.Tensor:
         """The actor's ``out_key`` over the ``T + 1`` observations, ``[E, T + 1, n, ...]``.
 
         The recurrent rollout of :meth:`actor_rollout` for actors writing more than one
-        value per agent (e.g. the logits of a categorical actor).
+        value per agent (e.g. the logits of a categorical actor). ``params`` defaults to
+        the online actor parameters (pass the target ones for a target actor).
         """
+        params = self.actor_network_params if params is None else params
         obs = torch.cat([batch.observation[:, :1], batch.next_observation], 1)
         E, T1 = obs.shape[:2]
         is_init = torch.zeros(E, T1, 1, dtype=torch.bool, device=obs.device)
         is_init[:, 0] = True
         k = self.tensor_keys
         td = TensorDict({k.observation: obs, k.is_init: is_init}, batch_size=[E, T1], device=obs.device)
-        with set_recurrent_mode(True), self.actor_network_params.to_module(
-            self.actor_network, preserve_module_state=False
-        ):
+        with set_recurrent_mode(True), params.to_module(self.actor_network, preserve_module_state=False):
             td = self.actor_network(td)
         return td.get(out_key)
 

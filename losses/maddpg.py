@@ -24,16 +24,18 @@ class MADDPGLoss(CoDeLoss):
         actor, critic: as for :class:`CoDeLoss`.
 
     Keyword Args:
-        n_agents, gamma, action_penalty, value_loss, use_state, separate_losses: as for
-        :class:`CoDeLoss`.
+        n_agents, gamma, action_penalty, value_loss, use_state, separate_losses, target_actor,
+        target_noise, target_noise_clip, lambda_return: as for :class:`CoDeLoss`.
     """
 
     def __init__(self, actor: nn.Module, critic: nn.Module, *, n_agents: int, gamma: float = 0.99,
                  action_penalty: float = 0.0, value_loss: str = "l2", use_state: bool = True,
-                 separate_losses: bool = False):
+                 separate_losses: bool = False, target_actor: bool = False, target_noise: float = 0.0,
+                 target_noise_clip: float = 0.5, lambda_return: float = 0.0):
         super().__init__(actor, critic, n_agents=n_agents, baseline="default_action", actor_update="dpg",
                          gamma=gamma, action_penalty=action_penalty, value_loss=value_loss, use_state=use_state,
-                         separate_losses=separate_losses)
+                         separate_losses=separate_losses, target_actor=target_actor, target_noise=target_noise,
+                         target_noise_clip=target_noise_clip, lambda_return=lambda_return)
 
     def compute_baseline(self, state, joint_obs, action, samples=None) -> torch.Tensor:
         """No baseline: ``b_i = 0`` ``[*, n]`` (the advantage is ``Q`` itself)."""

@@ -114,6 +114,8 @@ class Reference:
         state = torch.cat([(self.pos / scale).flatten(1), (vel / e.uav_speed).flatten(1),
                            (self.target() / scale).flatten(1), (self.opos / scale).flatten(1),
                            (self.ovel / e.uav_speed).flatten(1)], 1)
+        if e.observe_time:
+            state = torch.cat([state, (1 - self.steps / e.max_steps).unsqueeze(1)], 1)
         return obs, vis, state
 
     def step(self, action):
@@ -132,7 +134,7 @@ class Reference:
             ref = ref / ref.norm(dim=-1, keepdim=True).clamp_min(1e-6)
         else:
             ref = pdir
-        r = torch.where(active, (hu * ref).sum(-1), torch.ones_like(self.heading))
+        r = torch.where(active, (hu * ref).sum(-1), torch.ones_like(self.heading)) - e.r_energy * turn.abs()
         new = self.pos + vel * e.dt
         last = self.wp >= self.W - 1
         d_t = _swept(self.pos, vel, tgt, torch.zeros_like(tgt), e.dt)
@@ -147,8 +149,15 @@ class Reference:
         core = r.mean(1) if e.reward_mode == "ave" else r.amin(1)
         out_of = ((self.pos < 0) | (self.pos > torch.tensor(e.arena))).any(-1) & ~self.arrived
         team = core + e.r_collide * hit + e.r_target * success + e.r_exit * out_of.any(1)
+        if e.absorbing_success:  # the arrived swarm's 1 per step, up to the horizon
+            team = team + success * (e.max_steps - self.steps)
+        timed_out = self.steps >= e.max_steps
         term = hit | success
-        trunc = ~term & ((self.steps >= e.max_steps) | out_of.any(1))
+        if e.leave_arena == "terminate":
+            term = term | out_of.any(1)
+        if e.timeout == "terminate":
+            term = term | timed_out
+        trunc = ~term & (timed_out | out_of.any(1))
         self.min_uo = torch.minimum(self.min_uo, self.smin(d_uo))
         self.min_uu = torch.minimum(self.min_uu, self.smin(d_uu))
         self.coll, self.succ = self.coll | hit, self.succ | success
@@ -169,6 +178,11 @@ CASES = [
     (1, 1, {"fov_deg": 360.0}, "random", 32, 25),
     (5, 3, {"fov_deg": 120.0, "sensing_range": 60.0}, "random", 32, 25),
     (2, 1, {"r_exit": -7.0, "arena_width": 120.0}, "random", 48, 30),  # UAVs fly out: the exit penalty
+    # the objective's options: the horizon as termination, absorbing success, energy, time in the state
+    (2, 0, {"timeout": "terminate", "absorbing_success": True, "r_energy": 0.5, "observe_time": True,
+            "max_steps": 20}, "mixed", 32, 30),
+    (3, 2, {"timeout": "terminate", "leave_arena": "terminate", "absorbing_success": True, "r_energy": 1.0,
+            "observe_time": True, "reward": "min"}, "follow", 48, 30),
     # B = 1 runs the plain-Python step (envs/_scalar.py): the same physics
     (3, 2, {}, "random", 1, 30),
     (3, 2, {}, "follow", 1, 30),
@@ -176,6 +190,10 @@ CASES = [
     (2, 0, {}, "follow", 1, 30),
     (5, 3, {"fov_deg": 120.0, "sensing_range": 60.0}, "random", 1, 25),
     (2, 1, {"r_exit": -7.0, "arena_width": 120.0}, "random", 1, 30),
+    (2, 0, {"timeout": "terminate", "absorbing_success": True, "r_energy": 0.5, "observe_time": True,
+            "max_steps": 20}, "mixed", 1, 30),
+    (3, 2, {"timeout": "terminate", "leave_arena": "terminate", "absorbing_success": True, "r_energy": 1.0,
+            "observe_time": True, "reward": "min"}, "follow", 1, 30),
 ]
 
 

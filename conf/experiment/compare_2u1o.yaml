@@ -3,6 +3,17 @@
 # runs from +experiment=code_targets (same budget and seeds):
 #   code-train -m +experiment=compare_2u1o hydra/launcher=local_parallel
 #   code-report runs/results
+# The paper's objective (objective=paper): the setting of the results docs/results.md reports for it.
+defaults:
+  - override /objective: paper
+
+# and the paper's learner: no target actor, one critic, no target smoothing
+algo:
+  target_actor: false
+  twin_critic: false
+  target_noise: 0.0
+  baseline_every: 1
+
 hydra:
   sweeper:
     params:

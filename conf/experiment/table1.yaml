@@ -11,6 +11,17 @@
 # on a 2-core machine. The paper trains far longer (its epsilon schedule spans 12 000
 # episodes); raise train.episodes / exploration.anneal_episodes on the command line for a
 # longer sweep, e.g. train.episodes=6000 exploration.anneal_episodes=4000.
+# The paper's objective (objective=paper): the setting of the results docs/results.md reports for it.
+defaults:
+  - override /objective: paper
+
+# and the paper's learner: no target actor, one critic, no target smoothing
+algo:
+  target_actor: false
+  twin_critic: false
+  target_noise: 0.0
+  baseline_every: 1
+
 hydra:
   sweeper:
     params:

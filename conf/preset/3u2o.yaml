@@ -1,0 +1,10 @@
+# @package _global_
+# 3U2O with the budget of its reported results (docs/results.md, "The mission objective"):
+#   make train ARGS="+preset=3u2o"          # or: code-train +preset=3u2o seed=1
+defaults:
+  - override /env: 3u2o
+
+train:
+  episodes: 6000
+exploration:
+  anneal_episodes: 4000
