@@ -63,8 +63,9 @@ Per call, for every UAV of every environment:
    jittered global best evaluated as an extra particle.
 7. **Initial guess** — ``authors``: as the authors' code runs, the heading index starts
    at ``N(0, 1)`` (clamped to the grid: ω ≈ 0°) and the curvature index at
-   ``N(atan(y / x) in degrees, 1)`` of the UAV's absolute position: its snake prediction is
-   read before it is computed (from a zero array) and the two columns are swapped.
+   ``N(atan(y / x) in degrees, 1)`` of an absolute position (that of the k-th UAV of the
+   swarm for the k-th avoiding one): its snake prediction is read before it is computed
+   (from a zero array) and the two columns are swapped.
    ``heading`` (project): around the current heading and the previous curvature
    (``init_spread`` of the box), one particle exactly there and one on the path heading.
 8. **Action** — the environment flies straight for ``dt``, so the chosen arc is flown as
@@ -241,6 +242,8 @@ class E2CoopPolicy(Policy):
         self.generator = torch.Generator().manual_seed(self.seed)
         self.prev_kappa: torch.Tensor | None = None
         self.last_avoiding: torch.Tensor | None = None
+        # the arcs chosen in the last call: rows, UAVs, initial heading ω, counter-clockwise κ (each [K])
+        self.last_arcs: tuple[torch.Tensor, ...] | None = None
         d, s = edge_kernels(self.sigma)
         self._k_d, self._k_s, self._k_r = d, s, (d.numel() - 1) // 2
 
@@ -513,7 +516,9 @@ class E2CoopPolicy(Policy):
         p0 = e.uav_pos[idx_b, idx_i]  # [K, 2]
         theta = e.uav_heading[idx_b, idx_i]
         L = self.step_length
-        ctx = dict(p0=p0, theta=theta)
+        first_of_row = torch.searchsorted(idx_b, idx_b)  # idx_b is sorted: first index of each row
+        rank = torch.arange(idx_b.numel(), device=dev) - first_of_row  # k-th avoiding UAV of its row
+        ctx = dict(p0=p0, theta=theta, idx_b=idx_b, rank=rank)
         if self.steps.arc == "authors":
             # 100 samples per arc (linspace over [0, ΔS]); the cost reads the previous arc's
             # samples 1, 11, …, 91 and the candidate's 10, 20, …, 100
@@ -550,8 +555,10 @@ class E2CoopPolicy(Policy):
         noise = torch.randn(K, P, 2, generator=gen, device=dev)
         if self.steps.init == "authors":
             unit_idx = 2.0 / (GRID - 1)  # one grid index in [-1, 1] coordinates
-            p0 = ctx["p0"]
-            atan_deg = torch.rad2deg(torch.atan(p0[:, 1] / p0[:, 0]))  # the authors' atand(y0 / x0)
+            # the authors' atand(y0 / x0), read for the k-th UAV of the swarm when the k-th
+            # avoiding UAV is planned (their array is indexed by species, not by UAV)
+            p0 = self.env.uav_pos[ctx["idx_b"], ctx["rank"]]
+            atan_deg = torch.rad2deg(torch.atan(p0[:, 1] / p0[:, 0]))
             idx = torch.stack([torch.zeros_like(atan_deg), atan_deg], -1)[:, None] + noise  # grid indices
             return (-1.0 + (idx.clamp(1.0, GRID) - 1.0) * unit_idx).clamp(-1.0, 1.0)
         x = (u_pred[:, None] + self.init_spread * noise).clamp(-1, 1)
@@ -602,7 +609,7 @@ class E2CoopPolicy(Policy):
         d_all = torch.cdist(x, x).mean(-1)  # mean distance of each particle to the others [K, P]
         dg = (x - attract[:, None]).norm(dim=-1).mean(-1)
         dmin, dmax = d_all.amin(-1), d_all.amax(-1)
-        f = ((dg - dmin) / (dmax - dmin).clamp_min(1e-12)).clamp(0.0, 1.0)
+        f = (dg - dmin) / (dmax - dmin).clamp_min(1e-12)  # not clamped to [0, 1], as in the authors' code
         return (1.0 / (1.0 + 1.5 * 10.0 ** (-2.6 * f)))[:, None, None]
 
     def _pso_constricted(self, ctx, x: torch.Tensor) -> torch.Tensor:
@@ -661,5 +668,8 @@ class E2CoopPolicy(Policy):
             turn = wrap_angle(omega + kappa * self.step_length / 2 - theta)
             action[idx_b, idx_i] = (turn / e.max_turn).clamp(-1.0, 1.0)
             new_kappa[idx_b, idx_i] = kappa
+            self.last_arcs = (idx_b, idx_i, omega, kappa)
+        else:
+            self.last_arcs = None
         self.prev_kappa = new_kappa
         return action
