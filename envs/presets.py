@@ -132,16 +132,18 @@ class E2CoopAuthorsEpisode:
     ``formation`` is used through :meth:`make`).
     """
 
-    def __init__(self, env: SwarmAvoidanceEnv, speed: float, *, formation: bool = True) -> None:
+    def __init__(self, env: SwarmAvoidanceEnv, speed: float, *, formation: bool = True, moving_slots: bool = True) -> None:
         self.env, self.speed, self.formation = env, _check_speed(speed), bool(formation)
+        self.moving_slots = bool(moving_slots)
 
     @classmethod
-    def make(cls, speed: float, *, formation: bool = True, uav_speed: float | None = None,
+    def make(cls, speed: float, *, formation: bool = True, moving_slots: bool = True, uav_speed: float | None = None,
              **env_kwargs) -> "E2CoopAuthorsEpisode":
         """The env (5 m target radius with ``formation``) and its episode driver."""
         if formation:
             env_kwargs.setdefault("target_radius", 5.0)
-        return cls(e2coop_authors_env(speed, uav_speed=uav_speed, **env_kwargs), speed, formation=formation)
+        return cls(e2coop_authors_env(speed, uav_speed=uav_speed, **env_kwargs), speed, formation=formation,
+                   moving_slots=moving_slots)
 
     def reset(self) -> TensorDictBase:
         td = _authors_reset(self.env, self.speed)
@@ -168,15 +170,21 @@ class E2CoopAuthorsEpisode:
         if not self.formation:
             return
         e = self.env
-        self.stopped |= self.passed().all(-1)
+        passed = self.passed()
+        self.stopped |= passed.all(-1)
         moving = ~self.stopped
         step = e.uav_speed * e.dt
         left = (self.dest - self.centre).norm(dim=-1).clamp_max(step)
         self.centre = torch.where(moving[:, None], self.centre + left[:, None] * self.direction, self.centre)
-        if bool(self.stopped.any()):
+        back = passed | self.stopped[:, None]
+        if self.moving_slots:
+            back = back & ~e.arrived
+        else:
+            back = self.stopped[:, None].expand_as(passed)
+        if bool(back.any()):
             wp = e.waypoints.clone()
             slots = self.centre[:, None] + self.offsets
-            wp[self.stopped, :, -1] = slots[self.stopped]
+            wp[:, :, -1] = torch.where(back[..., None], slots, wp[:, :, -1])
             e.waypoints = wp
 
 
