@@ -31,6 +31,7 @@ import torch
 from torchrl.envs.utils import step_mdp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from code_torchrl.envs.physics import wrap_angle  # noqa: E402
 from code_torchrl.envs.presets import E2CoopAuthorsEpisode  # noqa: E402
 from code_torchrl.evaluate import cpu_model  # noqa: E402
 from code_torchrl.planners import E2CoopPolicy  # noqa: E402
@@ -79,6 +80,12 @@ def run(speed: float, seed: int, variant: str, kwargs: dict, args) -> dict:
     td = ep.reset()
     planner = E2CoopPolicy(variant, particles=args.particles, iterations=args.iterations, seed=seed, **kwargs).bind(env)
     turns, per_uav_s = [], []
+    # the turning of the planned arcs themselves, as the authors' UAVs fly them: at a planned
+    # step the kink to the arc's initial heading plus |κ| ΔS, otherwise the env's turn
+    tangent = env.uav_heading[0].clone()
+    arc_energy = torch.zeros(env.n_uavs)
+    step = env.uav_speed * env.dt
+    ends_u2o = float((env.uav_pos - env.obs_pos).norm(dim=-1).min())  # at step ends, as the authors' code measures
     for _ in range(env.max_steps):
         ep.before_step()
         active = ~env.arrived[0]
@@ -87,8 +94,18 @@ def run(speed: float, seed: int, variant: str, kwargs: dict, args) -> dict:
         dt = time.perf_counter() - t0
         if planner.last_planned:
             per_uav_s.append(dt / planner.last_planned)
-        turns.append(td.get(("agents", "action"))[0, :, 0].clamp(-1, 1) * env.max_turn * active)
+        turn = td.get(("agents", "action"))[0, :, 0].clamp(-1, 1) * env.max_turn * active
+        turns.append(turn)
+        new_tangent = wrap_angle(env.uav_heading[0] + turn)
+        kink = wrap_angle(new_tangent - tangent).abs()
+        if planner.last_arcs is not None:
+            _, i, omega, kappa = planner.last_arcs
+            kink[i] = wrap_angle(omega - tangent[i]).abs() + kappa.abs() * step
+            new_tangent[i] = wrap_angle(omega + kappa * step)
+        arc_energy += kink * active
+        tangent = new_tangent
         td = env.step(td)
+        ends_u2o = min(ends_u2o, float(((env.uav_pos - env.obs_pos).norm(dim=-1)[0] + 1e9 * env.arrived[0]).min()))
         done = bool(td.get(("next", "done")).any())
         metrics = td.get(("next", "metrics"))
         if done:
@@ -96,8 +113,8 @@ def run(speed: float, seed: int, variant: str, kwargs: dict, args) -> dict:
         td = step_mdp(td)
     out_of_arena = not bool(metrics["success"][0]) and not bool(metrics["collision"][0]) and int(metrics["steps"][0]) < env.max_steps
     return {
-        "speed": speed, "seed": seed, "energy": float(metrics["energy"][0].sum()),
-        "u2o": float(metrics["min_dist_u2o"][0]), "u2u": float(metrics["min_dist_u2u"][0]),
+        "speed": speed, "seed": seed, "energy": float(metrics["energy"][0].sum()), "arc_energy": float(arc_energy.sum()),
+        "u2o": float(metrics["min_dist_u2o"][0]), "u2o_ends": ends_u2o, "u2u": float(metrics["min_dist_u2u"][0]),
         "collision": bool(metrics["collision"][0]), "success": bool(metrics["success"][0]),
         "left_arena": out_of_arena, "steps": int(metrics["steps"][0]),
         "reversals": sign_reversals(torch.stack(turns), args.turn_eps), "planning_s": per_uav_s,
@@ -110,7 +127,10 @@ def summarise(rows: list[dict]) -> dict:
     rev = [r["reversals"] for r in rows]
     return {
         "runs": len(rows), "energy_mean": statistics.fmean(energy), "energy_std": statistics.pstdev(energy),
+        "arc_energy_mean": statistics.fmean(r["arc_energy"] for r in rows),
+        "arc_energy_std": statistics.pstdev([r["arc_energy"] for r in rows]),
         "u2o_mean": statistics.fmean(r["u2o"] for r in rows), "u2o_min": min(r["u2o"] for r in rows),
+        "u2o_ends_mean": statistics.fmean(r["u2o_ends"] for r in rows), "u2o_ends_min": min(r["u2o_ends"] for r in rows),
         "u2u_mean": statistics.fmean(r["u2u"] for r in rows), "u2u_min": min(r["u2u"] for r in rows),
         "collisions": sum(r["collision"] for r in rows), "left_arena": sum(r["left_arena"] for r in rows),
         "success": sum(r["success"] for r in rows), "reversals_min": min(rev), "reversals_max": max(rev),
@@ -121,12 +141,12 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def table(results: dict[str, dict[str, dict]]) -> str:
-    lines = ["| v | planner | energy (rad, 3 UAVs) | min UAV–intruder (m) | min UAV–UAV (m) | collisions | left the arena "
+    lines = ["| v | planner | energy (rad, 3 UAVs) | of the planned arcs (rad) | min UAV–intruder (m) | at step ends (m) | min UAV–UAV (m) | collisions | left the arena "
              "| heading sign reversals per run | planning per avoiding UAV (ms, p50 / mean) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for group in GROUPS:
         ref = AUTHORS_REFERENCE[group]
-        lines.append(f"| {group} | *authors' code (issue 15)* | {ref['energy']} | {ref['u2o']} | {ref['u2u']} | "
+        lines.append(f"| {group} | *authors' code (issue 15)* | {ref['energy']} | | | {ref['u2o']} | {ref['u2u']} | "
                      f"{ref['collisions']} | | {ref['reversals']} | {ref['planning_ms']} |")
         for label, groups in results.items():
             s = groups.get(group)
@@ -134,7 +154,9 @@ def table(results: dict[str, dict[str, dict]]) -> str:
                 continue
             plan = "—" if s["planning_ms_p50"] is None else f"{s['planning_ms_p50']:.1f} / {s['planning_ms_mean']:.1f}"
             lines.append(
-                f"| {group} | {label} | {s['energy_mean']:.1f} ± {s['energy_std']:.1f} | {s['u2o_mean']:.1f} (min {s['u2o_min']:.2f}) | "
+                f"| {group} | {label} | {s['energy_mean']:.1f} ± {s['energy_std']:.1f} | "
+                f"{s['arc_energy_mean']:.1f} ± {s['arc_energy_std']:.1f} | {s['u2o_mean']:.1f} (min {s['u2o_min']:.2f}) | "
+                f"{s['u2o_ends_mean']:.1f} (min {s['u2o_ends_min']:.2f}) | "
                 f"{s['u2u_mean']:.1f} (min {s['u2u_min']:.2f}) | {s['collisions']} / {s['runs']} | {s['left_arena']} | "
                 f"{s['reversals_min']}–{s['reversals_max']} (mean {s['reversals_mean']:.1f}) | {plan} |")
     return "\n".join(lines) + "\n"
