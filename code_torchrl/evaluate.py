@@ -34,7 +34,7 @@ import platform
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import hydra
 import torch
@@ -53,6 +53,16 @@ PAPER_TABLE2 = {
 
 @dataclass
 class E2CoopConfig:
+    # authors | project: every step as the authors' code runs it, or as this project had it;
+    # trigger/field/arc/cost/pso/init override one step (null: the variant's), see
+    # code_torchrl/planners/e2coop.py
+    variant: str = "authors"
+    trigger: Optional[str] = None
+    field: Optional[str] = None
+    arc: Optional[str] = None
+    cost: Optional[str] = None
+    pso: Optional[str] = None
+    init: Optional[str] = None
     particles: int = 200
     iterations: int = 100
     n_points: int = 20

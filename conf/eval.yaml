@@ -17,7 +17,7 @@ progress: true
 out_dir: ${hydra:runtime.output_dir}
 
 planners:
-  e2coop: {particles: 200, iterations: 100, n_points: 20, collision_weight: 1.0}
+  e2coop: {variant: authors, particles: 200, iterations: 100, n_points: 20, collision_weight: 1.0}
   apf: {k_att: 1.0, k_rep: 2.0e6, rho0_obstacle: 50.0, rho0_uav: 25.0}
   orca: {time_horizon: 5.0, obstacle_margin: 10.0}
 

@@ -17,7 +17,7 @@ device: cpu
 out_dir: ${hydra:runtime.output_dir}
 
 planners:
-  e2coop: {particles: 200, iterations: 100, n_points: 20, collision_weight: 1.0}
+  e2coop: {variant: authors, particles: 200, iterations: 100, n_points: 20, collision_weight: 1.0}
 
 hydra:
   run:
