@@ -13,3 +13,12 @@ def seeded_quiet_losses():
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="No target network updater")
         yield
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Small tensors: one intra-op thread is fastest, and it avoids spinning on a shared CPU."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

@@ -8,7 +8,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 from hydra import compose, initialize_config_module
 
 from code_torchrl.evaluate import EvalError, run_evaluation
@@ -21,12 +20,7 @@ TABLE_KEYS = ("reaction_ms_mean", "reaction_ms_std", "energy_episode_mean", "ene
               "d_u2u_mean", "collision_rate", "success_rate", "episode_reward_mean")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def eval_cfg(out_dir: Path, *overrides: str, config: str = "eval"):

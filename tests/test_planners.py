@@ -17,13 +17,7 @@ from code_torchrl.planners.e2coop import constriction
 SMALL_PSO = {"particles": 20, "iterations": 10}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Small tensors: one intra-op thread is fastest, and it avoids spinning on a shared CPU."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _planner(name: str):
@@ -73,10 +67,10 @@ def test_constriction_coefficient():
 
 
 def test_pso_improves_on_its_start():
-    """The optimised arc never costs more than the predicted (start) arc."""
+    """The project PSO (evaluated start) never returns an arc that costs more than its start arc."""
     env = SwarmAvoidanceEnv(3, 2, batch_size=4, seed=1)
     env.reset()
-    planner = E2CoopPolicy(particles=30, iterations=15).bind(env)
+    planner = E2CoopPolicy("project", particles=30, iterations=15).bind(env)
     idx_b, idx_i = torch.arange(4).repeat_interleave(3), torch.arange(3).repeat(4)
     ctx = planner._context(idx_b, idx_i)
     start = torch.zeros(12, 2)
@@ -140,26 +134,30 @@ def test_head_on_straight_collides_planners_avoid(shape):
 
 
 def test_3u2o_collision_rates_far_below_straight_flight():
-    # measured on these 50 episodes: straight 100 %, APF 2 %, E2Coop (20 x 10) 2 %, ORCA 4 %
+    # measured on these 50 episodes: straight 100 %, APF 2 %, E2Coop project variant (20 x 10) 2 %,
+    # ORCA 4 %; the authors' E2Coop (20 x 10) 36 %, 13 of its 18 collisions with an obstacle
     rates = {}
-    names = ["straight", "apf", "e2coop"]
+    names = ["straight", "apf", "e2coop[project]"]
     try:
         import rvo2  # noqa: F401
 
         names.append("orca")
     except ImportError:
         pass
+    names.append("e2coop")
     for name in names:
         env = SwarmAvoidanceEnv(3, 2, batch_size=50, seed=0)
-        result = run_episodes(env, _planner(name), 123, env.max_steps)
+        planner = E2CoopPolicy("project", **SMALL_PSO) if name == "e2coop[project]" else _planner(name)
+        result = run_episodes(env, planner, 123, env.max_steps)
         rates[name] = result["collision"].float().mean().item()
         if name != "straight":
             # the reported distances before a collision are never below the safety distance
             collided = result["collision"]
             assert (result["min_dist_u2o_safe"][collided] >= 0).all()
     assert rates["straight"] >= 0.95
-    for name in names[1:]:
+    for name in names[1:-1]:
         assert rates[name] <= 0.15, rates
+    assert rates["e2coop"] <= 0.5, rates  # the authors' variant: well below straight flight, far from 0
 
 
 def test_distances_before_collision_exclude_the_colliding_step():
