@@ -6,10 +6,12 @@
 
 The scenario is ``code_torchrl.envs.presets`` (geometry of ``runmeE2Coop.m``, episodes ending
 when the formation is restored unless ``--no-formation``). For every speed and planner
-seed one run; per run: energy (total turning Σ|Δheading| over the 3 UAVs, rad), minimum
+seed one run; per run: energy (total turning Σ|Δheading| over the 3 UAVs, rad; also up to
+the step when every UAV has passed the intruder, and the turning of the planned arcs
+themselves, as the authors' UAVs fly them), minimum
 UAV–intruder and UAV–UAV distance (the env's swept distances), collision, heading sign
 reversals (sign changes between successive turns larger than ``--turn-eps`` rad, summed
-over the UAVs) and planning time per avoiding UAV (policy-call wall time / UAVs that
+over the UAVs; also with turns over 1° only) and planning time per avoiding UAV (policy-call wall time / UAVs that
 ran the PSO in it, over calls with any). Runs are grouped v = 0–4 and v = 5–10, as in
 issue 15, next to the numbers of the authors' MATLAB code from that issue (GNU Octave
 7.3, 3 runs per speed; 1.2–1.4 s per avoiding UAV).
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import sys
@@ -86,8 +89,11 @@ def run(speed: float, seed: int, variant: str, kwargs: dict, args) -> dict:
     arc_energy = torch.zeros(env.n_uavs)
     step = env.uav_speed * env.dt
     ends_u2o = float((env.uav_pos - env.obs_pos).norm(dim=-1).min())  # at step ends, as the authors' code measures
+    energy_at_pass = None  # the env's energy when every UAV has passed the intruder
     for _ in range(env.max_steps):
         ep.before_step()
+        if energy_at_pass is None and bool(ep.passed().all()):
+            energy_at_pass = env.metric["energy"][0].clone()
         active = ~env.arrived[0]
         t0 = time.perf_counter()
         td = planner(td)
@@ -117,7 +123,10 @@ def run(speed: float, seed: int, variant: str, kwargs: dict, args) -> dict:
         "u2o": float(metrics["min_dist_u2o"][0]), "u2o_ends": ends_u2o, "u2u": float(metrics["min_dist_u2u"][0]),
         "collision": bool(metrics["collision"][0]), "success": bool(metrics["success"][0]),
         "left_arena": out_of_arena, "steps": int(metrics["steps"][0]),
-        "reversals": sign_reversals(torch.stack(turns), args.turn_eps), "planning_s": per_uav_s,
+        "reversals": sign_reversals(torch.stack(turns), args.turn_eps),
+        "reversals_1deg": sign_reversals(torch.stack(turns), math.radians(1.0)),
+        "energy_avoidance": float(energy_at_pass.sum()) if energy_at_pass is not None else float(metrics["energy"][0].sum()),
+        "planning_s": per_uav_s,
     }
 
 
@@ -125,6 +134,7 @@ def summarise(rows: list[dict]) -> dict:
     energy = [r["energy"] for r in rows]
     plan = [s for r in rows for s in r["planning_s"]]
     rev = [r["reversals"] for r in rows]
+    rev1 = [r["reversals_1deg"] for r in rows]
     return {
         "runs": len(rows), "energy_mean": statistics.fmean(energy), "energy_std": statistics.pstdev(energy),
         "arc_energy_mean": statistics.fmean(r["arc_energy"] for r in rows),
@@ -134,19 +144,20 @@ def summarise(rows: list[dict]) -> dict:
         "u2u_mean": statistics.fmean(r["u2u"] for r in rows), "u2u_min": min(r["u2u"] for r in rows),
         "collisions": sum(r["collision"] for r in rows), "left_arena": sum(r["left_arena"] for r in rows),
         "success": sum(r["success"] for r in rows), "reversals_min": min(rev), "reversals_max": max(rev),
-        "reversals_mean": statistics.fmean(rev),
+        "reversals_mean": statistics.fmean(rev), "reversals_1deg_min": min(rev1), "reversals_1deg_max": max(rev1),
+        "energy_avoidance_mean": statistics.fmean(r["energy_avoidance"] for r in rows),
         "planning_ms_p50": 1e3 * statistics.median(plan) if plan else None,
         "planning_ms_mean": 1e3 * statistics.fmean(plan) if plan else None,
     }
 
 
 def table(results: dict[str, dict[str, dict]]) -> str:
-    lines = ["| v | planner | energy (rad, 3 UAVs) | of the planned arcs (rad) | min UAV–intruder (m) | at step ends (m) | min UAV–UAV (m) | collisions | left the arena "
-             "| heading sign reversals per run | planning per avoiding UAV (ms, p50 / mean) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| v | planner | energy (rad, 3 UAVs) | until all passed the intruder | of the planned arcs (rad) | min UAV–intruder (m) | at step ends (m) | min UAV–UAV (m) | collisions | left the arena "
+             "| heading sign reversals per run (turns > 1°) | planning per avoiding UAV (ms, p50 / mean) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for group in GROUPS:
         ref = AUTHORS_REFERENCE[group]
-        lines.append(f"| {group} | *authors' code (issue 15)* | {ref['energy']} | | | {ref['u2o']} | {ref['u2u']} | "
+        lines.append(f"| {group} | *authors' code (issue 15)* | {ref['energy']} | | | | {ref['u2o']} | {ref['u2u']} | "
                      f"{ref['collisions']} | | {ref['reversals']} | {ref['planning_ms']} |")
         for label, groups in results.items():
             s = groups.get(group)
@@ -154,11 +165,12 @@ def table(results: dict[str, dict[str, dict]]) -> str:
                 continue
             plan = "—" if s["planning_ms_p50"] is None else f"{s['planning_ms_p50']:.1f} / {s['planning_ms_mean']:.1f}"
             lines.append(
-                f"| {group} | {label} | {s['energy_mean']:.1f} ± {s['energy_std']:.1f} | "
+                f"| {group} | {label} | {s['energy_mean']:.1f} ± {s['energy_std']:.1f} | {s['energy_avoidance_mean']:.1f} | "
                 f"{s['arc_energy_mean']:.1f} ± {s['arc_energy_std']:.1f} | {s['u2o_mean']:.1f} (min {s['u2o_min']:.2f}) | "
                 f"{s['u2o_ends_mean']:.1f} (min {s['u2o_ends_min']:.2f}) | "
                 f"{s['u2u_mean']:.1f} (min {s['u2u_min']:.2f}) | {s['collisions']} / {s['runs']} | {s['left_arena']} | "
-                f"{s['reversals_min']}–{s['reversals_max']} (mean {s['reversals_mean']:.1f}) | {plan} |")
+                f"{s['reversals_min']}–{s['reversals_max']} (mean {s['reversals_mean']:.1f}; "
+                f"{s['reversals_1deg_min']}–{s['reversals_1deg_max']}) | {plan} |")
     return "\n".join(lines) + "\n"
 
 

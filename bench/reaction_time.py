@@ -11,10 +11,11 @@ step:
   sequences of real 3U2O episodes flown by the actor;
 - eager actor: the same step through the ``nn.Module`` (``OnboardActor``), and the whole
   swarm's ``GRUActor`` TensorDict policy call divided by the number of UAVs;
-- E2Coop: the policy call of our vectorised E2Coop (default 200 particles × 100
-  iterations) on 3U2O episodes in one environment, divided by the number of UAVs that
-  ran the particle swarm in that call, over the calls where any did (steps where no UAV
-  avoids cost ≈ 0.3 ms for the whole swarm and are reported separately).
+- E2Coop: the policy call of our vectorised E2Coop (``--e2coop-variant``, default the
+  authors' algorithm; 200 particles × 100 iterations) on 3U2O episodes in one
+  environment, divided by the number of UAVs that ran the particle swarm in that call,
+  over the calls where any did (steps where no UAV avoids cost ≈ 0.3 ms for the whole
+  swarm and are reported separately).
 
 The ratio is p50(E2Coop) / p50(ONNX Runtime). The paper's numbers (7 ms CoDe, 480 ms
 E2Coop per decision, Table 2) are printed beside ours, labelled as the paper's. Timing
@@ -97,11 +98,11 @@ def time_step_fn(step, sequences, hidden0, repeats: int) -> np.ndarray:
 
 
 @torch.no_grad()
-def e2coop_times(episodes: int, seed: int, particles: int, iterations: int):
+def e2coop_times(episodes: int, seed: int, particles: int, iterations: int, variant: str = "authors"):
     from torchrl.envs.utils import step_mdp
 
     env = make_env(3, 2, 1, seed)
-    planner = E2CoopPolicy(particles=particles, iterations=iterations, collision_weight=1.0)
+    planner = E2CoopPolicy(variant, particles=particles, iterations=iterations, collision_weight=1.0)
     per_planned, idle = [], []
     for e in range(episodes):
         env.set_seed(seed + e)
@@ -147,6 +148,8 @@ def main(argv=None) -> None:
     ap.add_argument("--e2coop-episodes", type=int, default=3)
     ap.add_argument("--particles", type=int, default=200)
     ap.add_argument("--iterations", type=int, default=100)
+    ap.add_argument("--e2coop-variant", choices=("authors", "project"), default="authors",
+                    help="E2Coop as its authors' code runs (default) or the project's earlier variant")
     ap.add_argument("--seed", type=int, default=20240000)
     ap.add_argument("--write-docs", metavar="PERFORMANCE_MD", help="write the results under '## Reaction time'")
     args = ap.parse_args(argv)
@@ -184,14 +187,15 @@ def main(argv=None) -> None:
             t_ts = time_step_fn(ts, sequences, h0, args.repeats)
             time_step_fn(onboard, sequences[:3], h0, 1)
             t_eager = time_step_fn(onboard, sequences, h0, args.repeats)
-    t_e2, t_idle = e2coop_times(args.e2coop_episodes, args.seed, args.particles, args.iterations)
+    t_e2, t_idle = e2coop_times(args.e2coop_episodes, args.seed, args.particles, args.iterations, args.e2coop_variant)
 
     rows = {
         "CoDe actor, ONNX Runtime (1 thread)": stats_ms(t_onnx),
         "CoDe actor, TorchScript (1 thread)": stats_ms(t_ts),
         "CoDe actor, eager `OnboardActor` (nn.Module)": stats_ms(t_eager),
         "CoDe actor, eager `GRUActor` TensorDict policy (swarm call / 3)": stats_ms(swarm_calls),
-        f"E2Coop (ours, {args.particles} particles × {args.iterations} iterations), call / avoiding UAVs in it": stats_ms(t_e2),
+        f"E2Coop (ours, {args.e2coop_variant} variant, {args.particles} particles × {args.iterations} iterations), "
+        "call / avoiding UAVs in it": stats_ms(t_e2),
         "E2Coop (ours), steps without avoidance, per UAV": stats_ms(t_idle) if t_idle.size else None,
     }
     ratio = rows[next(k for k in rows if k.startswith("E2Coop (ours, "))]["p50"] / rows["CoDe actor, ONNX Runtime (1 thread)"]["p50"]
