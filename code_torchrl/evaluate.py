@@ -22,7 +22,8 @@ Reported per policy (JSON + a markdown table; several policies → one side-by-s
   over UAVs (mean ± std), the JSON also the per-UAV mean;
 - d_U2O / d_U2U: mean over episodes of the minimum UAV–obstacle / UAV–UAV distance
   before any collision (swept distances of the steps before the colliding step);
-- collision rate, success rate, mean episode reward.
+- collision rate (in the JSON also split by the pair that collided: UAV–obstacle,
+  UAV–UAV; an episode with both counts in both), success rate, mean episode reward.
 """
 from __future__ import annotations
 
@@ -268,6 +269,9 @@ def evaluate_policy(cfg: Any, spec: str, bar: tqdm | None = None) -> tuple[str, 
         "d_u2o_incl_collision_step_mean": float(cat["min_dist_u2o"].double().mean()),
         "d_u2u_incl_collision_step_mean": float(cat["min_dist_u2u"].double().mean()),
         "collision_rate": float(cat["collision"].double().mean()),
+        # which pair collided: the minimum distance (colliding step included) below the safety distance
+        "collision_u2o_rate": float((cat["collision"] & (cat["min_dist_u2o"] < float(cfg.env.d_obs))).double().mean()),
+        "collision_u2u_rate": float((cat["collision"] & (cat["min_dist_u2u"] < float(cfg.env.d_v2v))).double().mean()),
         "success_rate": float(cat["success"].double().mean()),
         "exit_rate": float((failed & ~ran_out).double().mean()),
         "timeout_rate": float((failed & ran_out).double().mean()),

@@ -51,6 +51,9 @@ def test_two_policies_write_json_and_markdown(tmp_path):
         outcomes = row["success_rate"] + row["collision_rate"] + row["exit_rate"] + row["timeout_rate"]
         assert abs(outcomes - 1.0) < 1e-9
         assert row["success_rate"] <= row["arrival_rate"] <= 1.0  # a success brings every UAV home
+        # every collision is with an obstacle, another UAV or both
+        assert max(row["collision_u2o_rate"], row["collision_u2u_rate"]) <= row["collision_rate"]
+        assert row["collision_u2o_rate"] + row["collision_u2u_rate"] >= row["collision_rate"] - 1e-9
     table = (tmp_path / "table.md").read_text().strip().splitlines()
     assert len(table) == 2 + 2 and "reaction time" in table[0] and table[2].startswith("| straight |")
     assert payload["results"].keys() == data["results"].keys()
