@@ -18,12 +18,16 @@ planner can be compared with the numbers of that code on the same geometry:
 Only the state is replaced after a normal reset, so everything else (collision checks,
 metrics, path following) is the environment's own.
 
-The authors' episode also ends differently from the task's: once every UAV has passed the
-intruder, the virtual centre stops and the UAVs fly back to their formation slots around
-it; the run ends when the formation is restored (every UAV within 5 m of its slot).
-:class:`E2CoopAuthorsEpisode` applies that rule through the same setters (each UAV's target
-becomes its slot, with a 5 m target radius); ``formation=False`` keeps the task's rule
-(fly on to the slot at the destination, the env's target radius).
+The authors' episode also ends differently from the task's: a UAV that has passed the
+intruder flies to its formation slot (the virtual centre plus its initial offset), the
+centre stops once every UAV has passed, and the run ends when the formation is restored
+(every UAV within 5 m of its slot). :class:`E2CoopAuthorsEpisode` applies that rule
+through the same setters (each passed UAV's target becomes its slot, with a 5 m target
+radius); ``formation=False`` keeps the task's rule (fly on to the slot at the
+destination, the env's target radius). Two differences remain: the env's UAVs keep their
+speed where the authors' slow to 5 m per step on the way back, and a UAV that comes
+within 5 m of its still-moving slot hovers there (the env's arrival is final) where the
+authors' waits one step and follows it again.
 """
 from __future__ import annotations
 
@@ -125,11 +129,11 @@ class E2CoopAuthorsEpisode:
     """One run of the authors' test: reset, then :meth:`before_step` before every policy call.
 
     ``formation=True`` (the authors' rule): while any UAV still has the intruder ahead, the
-    virtual centre moves ``uav_speed · dt`` per step toward the destination; once all have
-    passed it, it stops and each UAV's target becomes its slot (centre + the UAV's initial
-    offset from it). Build the env with ``e2coop_authors_env(..., target_radius=5.0)`` for
-    the authors' "formation restored" test (the default of :func:`e2coop_authors_env` when
-    ``formation`` is used through :meth:`make`).
+    virtual centre moves ``uav_speed · dt`` per step toward the destination; a UAV that
+    has passed the intruder targets its slot (centre + its initial offset from it;
+    ``moving_slots=False``: only once all have passed), and once all have passed the
+    centre stops. :meth:`make` builds the env with the authors' 5 m "formation restored"
+    radius as its target radius.
     """
 
     def __init__(self, env: SwarmAvoidanceEnv, speed: float, *, formation: bool = True, moving_slots: bool = True) -> None:

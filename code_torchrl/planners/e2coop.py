@@ -85,6 +85,10 @@ Deviations from the authors' code that remain with ``variant="authors"`` (and wh
   formation slot; the authors' UAV–UAV separation by an altitude PSO has no 2-D
   counterpart, so swarm members are not avoided at all (as in the authors' 2-D plane);
 - with several intruders the trigger tests each one (within its start distance and ahead);
+  "ahead" is measured along each UAV's start → target direction (the authors': toward
+  the point (350, 350), 2–3° off that on their test);
+- on the CoDe task the virtual centre is placed from the spawn formation and moves
+  straight toward the targets' centre, whatever the bends of the pre-planned paths;
 - the image is built only in a window around each avoiding UAV, and beyond the arena
   border the field is extended analytically instead of the authors' mirrored padding;
 - the virtual centre stops at the destination instead of oscillating around it, and the
