@@ -195,3 +195,19 @@ def test_authors_constants_are_the_scripts():
     assert E2COOP_AUTHORS["intruder_start"] == (180.0, 180.0) and E2COOP_AUTHORS["radius"] == 20.0
     env = e2coop_authors_env(10.0, uav_speed=10.0)
     assert env.uav_speed == 10.0 and env.n_waypoints == 1
+
+
+def test_every_combination_of_step_variants_plans_valid_actions():
+    import itertools
+
+    for combo in itertools.product(*STEP_CHOICES.values()):
+        ep = E2CoopAuthorsEpisode.make(8.0)
+        td = ep.reset()
+        ep.env.obs_pos = torch.tensor([[[140.0, 140.0]]])  # within every trigger's reach
+        planner = E2CoopPolicy(particles=6, iterations=2, **dict(zip(STEP_CHOICES, combo))).bind(ep.env)
+        for _ in range(2):
+            td = planner(td)
+            action = td.get(("agents", "action"))
+            assert planner.last_planned > 0, combo
+            assert torch.isfinite(action).all() and action.abs().max() <= 1.0, combo
+            td = step_mdp(ep.env.step(td))
