@@ -22,6 +22,7 @@ options, e.g. ``project:collision_weight=0`` or ``authors:pso=adaptive``.
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import math
 import os
@@ -59,10 +60,17 @@ def parse_variant(spec: str) -> tuple[str, dict]:
         key, eq, value = item.partition("=")
         if not eq:
             raise SystemExit(f"e2coop_authors: option {item!r} of {spec!r} is invalid; allowed: key=value")
+        allowed = [k for k in inspect.signature(E2CoopPolicy).parameters if k not in ("variant", "particles", "iterations", "seed")]
+        if key not in allowed:
+            raise SystemExit(f"e2coop_authors: option {key!r} of {spec!r} is invalid; allowed: {' | '.join(allowed)}")
         try:
             kwargs[key] = float(value)
         except ValueError:
             kwargs[key] = value
+    try:
+        E2CoopPolicy(name, **kwargs)
+    except (ValueError, TypeError) as err:
+        raise SystemExit(f"e2coop_authors: {spec!r}: {err}") from None
     return name, kwargs
 
 
@@ -206,7 +214,8 @@ def main(argv: list[str] | None = None) -> dict:
                          for g, rng in GROUPS.items() if any(int(r["speed"]) in rng for r in rows)}
         print(f"{spec}: {len(rows)} runs done", file=sys.stderr, flush=True)
     md = table(results)
-    machine = f"{cpu_model()}, {os.cpu_count()} logical CPUs, torch {torch.__version__}, {args.threads} thread(s)"
+    machine = (f"{cpu_model()}, {os.cpu_count()} logical CPUs (load average {os.getloadavg()[0]:.1f} at the end), "
+               f"no GPU used, torch {torch.__version__}, {args.threads} thread(s)")
     print(md + f"\nMachine: {machine}. Command: python bench/e2coop_authors.py {' '.join(argv if argv is not None else sys.argv[1:])}")
     payload = {"machine": machine, "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
                "summary": results, "runs": all_rows, "authors_reference": AUTHORS_REFERENCE}

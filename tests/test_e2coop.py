@@ -187,6 +187,8 @@ def test_bench_runs_and_rejects_bad_variants(capsys):
     assert "| 0–4 | authors |" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="variant 'octave' is invalid; allowed: authors | project"):
         e2coop_authors.main(["--variants", "octave"])
+    with pytest.raises(SystemExit, match="option 'colision_weight' of 'project:colision_weight=0' is invalid; allowed: "):
+        e2coop_authors.main(["--variants", "project:colision_weight=0"])
     with pytest.raises(SystemExit, match=r"speeds \[-2.0\] are invalid"):
         e2coop_authors.main(["--speeds", "-2"])
 
