@@ -8,7 +8,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 from hydra import compose, initialize_config_module
 
 from code_torchrl.evaluate import EvalError, run_evaluation
@@ -21,12 +20,7 @@ TABLE_KEYS = ("reaction_ms_mean", "reaction_ms_std", "energy_episode_mean", "ene
               "d_u2u_mean", "collision_rate", "success_rate", "episode_reward_mean")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def eval_cfg(out_dir: Path, *overrides: str, config: str = "eval"):
@@ -57,6 +51,9 @@ def test_two_policies_write_json_and_markdown(tmp_path):
         outcomes = row["success_rate"] + row["collision_rate"] + row["exit_rate"] + row["timeout_rate"]
         assert abs(outcomes - 1.0) < 1e-9
         assert row["success_rate"] <= row["arrival_rate"] <= 1.0  # a success brings every UAV home
+        # every collision is with an obstacle, another UAV or both
+        assert max(row["collision_u2o_rate"], row["collision_u2u_rate"]) <= row["collision_rate"]
+        assert row["collision_u2o_rate"] + row["collision_u2u_rate"] >= row["collision_rate"] - 1e-9
     table = (tmp_path / "table.md").read_text().strip().splitlines()
     assert len(table) == 2 + 2 and "reaction time" in table[0] and table[2].startswith("| straight |")
     assert payload["results"].keys() == data["results"].keys()
