@@ -12,7 +12,7 @@ from __future__ import annotations
 from typing import Iterable
 
 import torch
-from tensordict import TensorDictBase, pad
+from tensordict import TensorDict, TensorDictBase, pad
 from tensordict.utils import NestedKey
 from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer
 
@@ -62,7 +62,19 @@ class EpisodeReplayBuffer:
         return self.buffer.sample()
 
     def state_dict(self) -> dict:
-        return self.buffer.state_dict()
+        """The filled rows only (not the whole preallocated storage) and the write cursor.
+
+        Plain nested dicts of tensors, so the file loads with ``weights_only=True``.
+        """
+        filled = len(self.buffer)
+        rows = self.buffer.storage[:filled].clone().to_dict() if filled else {}  # clone: a view would save the whole storage
+        return {"format": 2, "rows": rows, "filled": filled, "writer": self.buffer._writer.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
-        self.buffer.load_state_dict(state)
+        """Restore :meth:`state_dict`'s rows at the same positions, so sampling continues as it would have."""
+        if state.get("format") != 2:  # earlier versions saved the ReplayBuffer's own state (whole storage)
+            self.buffer.load_state_dict(state)
+            return
+        if state["filled"]:
+            self.buffer.extend(TensorDict(state["rows"], batch_size=[state["filled"], self.horizon]))
+        self.buffer._writer.load_state_dict(state["writer"])

@@ -6,10 +6,13 @@ and choices, so a bad value stops the run in one line before any work is done.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Mapping
 
 from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
 
 ALGORITHMS = ("code", "naive_default", "maddpg", "vdn", "iql", "shapley", "coma")
 REWARDS = ("ave", "min")
@@ -134,10 +137,64 @@ class Config:
     run_dir: str = "."
 
 
+# Keys that set how long a run goes on or how it is run, not what it learns: a run folder
+# may be continued or skipped under another value of these, and they stay out of the
+# configuration hash that names multirun folders.
+BUDGET_KEYS = (
+    "train.episodes", "train.time_budget_s", "train.resume", "train.overwrite", "train.progress",
+    "train.keep_buffer", "train.checkpoint_every", "run_dir",
+)
+
+
+def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(node, Mapping):
+        flat: dict[str, Any] = {}
+        for key, value in node.items():
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        return flat
+    return {prefix[:-1]: node}
+
+
+def comparable(cfg: Any) -> dict[str, Any]:
+    """The flat resolved config (``"algo.actor_lr": 0.0005``) without Hydra's node and the budget keys.
+
+    Two runs with equal ``comparable`` configs learn the same thing; accepts a DictConfig
+    (Hydra's, with or without its ``hydra`` node) or the plain dict a checkpoint stores.
+    """
+    if isinstance(cfg, DictConfig):
+        plain = OmegaConf.to_container(cfg, resolve=False)
+        plain.pop("hydra", None)
+        plain.pop("run_dir", None)  # ${hydra:runtime.output_dir}: not resolvable while Hydra names the folder
+        cfg = OmegaConf.to_container(OmegaConf.create(plain), resolve=True)
+    flat = _flatten(cfg)
+    return {key: value for key, value in flat.items() if key not in BUDGET_KEYS and not key.startswith("hydra.")}
+
+
+def config_diff(saved: Any, requested: Any) -> list[str]:
+    """``key: saved -> requested`` for every non-budget key that differs, sorted by key."""
+    a, b = comparable(saved), comparable(requested)
+    missing = "(absent)"
+    return [f"{key}: {a.get(key, missing)!r} -> {b.get(key, missing)!r}"
+            for key in sorted(set(a) | set(b)) if a.get(key, missing) != b.get(key, missing)]
+
+
+def config_hash(cfg: Any) -> str:
+    """Eight hex digits naming ``comparable(cfg)``: the same for the same run, whatever the budget."""
+    text = json.dumps(comparable(cfg), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:8]
+
+
+def _config_hash_resolver(*, _root_: DictConfig) -> str:
+    return config_hash(_root_)
+
+
 def register_configs() -> None:
-    """Register the schema so ``conf/config.yaml`` can extend it (``defaults: [schema]``)."""
+    """Register the schema so ``conf/config.yaml`` can extend it (``defaults: [schema]``), and
+    the ``${code_config_hash:}`` resolver that makes multirun folders unique per config."""
     cs = ConfigStore.instance()
     cs.store(name="schema", node=Config)
+    if not OmegaConf.has_resolver("code_config_hash"):
+        OmegaConf.register_new_resolver("code_config_hash", _config_hash_resolver)
 
 
 class ConfigError(ValueError):
@@ -147,6 +204,19 @@ class ConfigError(ValueError):
 def _check(ok: bool, key: str, value: Any, allowed: str) -> None:
     if not ok:
         raise ConfigError(f"{key}={value!r} is invalid; allowed: {allowed}")
+
+
+def check_device(device: str, key: str = "device") -> None:
+    """``device`` must name a device this torch build can use (a CPU-only torch has no ``cuda``)."""
+    import torch
+
+    _check(device == "cpu" or device.startswith("cuda"), key, device, "cpu | cuda | cuda:N")
+    if device.startswith("cuda"):
+        index = device.partition(":")[2]
+        _check(index == "" or index.isdigit(), key, device, "cpu | cuda | cuda:N")
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        _check(count > 0, key, device, "cpu (torch.cuda.is_available() is False: this torch build or machine has no GPU)")
+        _check(index == "" or int(index) < count, key, device, f"cpu | cuda | cuda:0 ... cuda:{count - 1}")
 
 
 def validate(cfg: Any) -> None:
@@ -161,7 +231,7 @@ def validate(cfg: Any) -> None:
     _check(cfg.algo.actor_features in ("raw", "ego"), "algo.actor_features", cfg.algo.actor_features, "raw | ego")
     _check(cfg.algo.critic_features in ("raw", "ego"), "algo.critic_features", cfg.algo.critic_features, "raw | ego")
     _check(cfg.algo.actor_update in ("dpg", "stochastic"), "algo.actor_update", cfg.algo.actor_update, "dpg | stochastic")
-    _check(cfg.device == "cpu" or cfg.device.startswith("cuda"), "device", cfg.device, "cpu | cuda | cuda:N")
+    check_device(cfg.device)
     positive = {
         "algo.num_samples": cfg.algo.num_samples, "algo.batch_episodes": cfg.algo.batch_episodes,
         "algo.buffer_episodes": cfg.algo.buffer_episodes, "algo.actor_lr": cfg.algo.actor_lr,

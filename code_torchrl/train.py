@@ -14,7 +14,6 @@ losses and ε go to TensorBoard, checkpoints and a JSON summary to the run folde
 from __future__ import annotations
 
 import functools
-import json
 import logging
 import math
 import sys
@@ -38,10 +37,8 @@ from code_torchrl.checkpoint import load_checkpoint, save_checkpoint, save_json
 from code_torchrl.config import ConfigError, register_configs, validate
 from code_torchrl.envs import SwarmAvoidanceEnv
 from code_torchrl.evaluation import evaluate, summarise
+from code_torchrl.runfolder import CHECKPOINT, LEGACY_BUFFER, SUMMARY, RunFolder, buffer_name, remove_if_empty
 
-CHECKPOINT = "checkpoint.pt"
-BUFFER = "buffer.pt"
-SUMMARY = "summary.json"
 EPISODE_SCALARS = ("episode_reward", "success", "collision", "min_dist_u2o", "min_dist_u2u", "energy", "steps")
 
 register_configs()
@@ -108,16 +105,23 @@ def make_collector(cfg: DictConfig, env: TransformedEnv, learner: Learner) -> Co
 
 
 class Trainer:
-    """Owns one run: its folder, environments, learner, buffer, logger and counters."""
+    """Owns one run: its folder, environments, learner, buffer, logger and counters.
 
-    def __init__(self, cfg: DictConfig) -> None:
+    Everything is built and checked before the first write to the run folder, so a
+    rejected command (a bad value, another config in the folder) leaves the folder as it was.
+    """
+
+    def __init__(self, cfg: DictConfig, folder: RunFolder | None = None) -> None:
         self.cfg = cfg
         self.run_dir = Path(cfg.run_dir)
         self.checkpoint_path = self.run_dir / CHECKPOINT
-        self._check_run_dir()
+        if folder is None:
+            folder = RunFolder(self.run_dir)
+            folder.check(cfg, allow_finished=False)
+        self.folder = folder
         torch.manual_seed(cfg.seed)
         torch.set_num_threads(cfg.train.threads)
-        probe = make_env(cfg, cfg.train.num_envs, cfg.seed)
+        probe = make_env(cfg, cfg.train.num_envs, cfg.seed)  # checks the env values
         self.learner: Learner = build_learner(cfg, probe)
         self.env = make_env(cfg, cfg.train.num_envs, cfg.seed, self.learner.actor)
         # periodic evaluations (and the choice of the best actor) use validation seeds;
@@ -133,40 +137,30 @@ class Trainer:
         self.last_eval: dict[str, float] = {}
         self.first_success: dict[str, float] = {}
         self.best: dict[str, Any] = {"score": None, "episode": -1, "actor": None}
-        if cfg.train.resume and self.checkpoint_path.exists():
-            self._load()
+        if cfg.train.resume and folder.checkpoint is not None:
+            self._load(folder.checkpoint)
+        folder.commit(cfg)  # the first write
         self.logger = TensorboardLogger(exp_name="tensorboard", log_dir=str(self.run_dir))
         if self.episodes == 0:
             self.logger.log_hparams(flat_hparams(cfg))
 
-    # ------------------------------------------------------------------ run folder
-    def _check_run_dir(self) -> None:
-        exists = self.checkpoint_path.exists()
-        if exists and not (self.cfg.train.resume or self.cfg.train.overwrite):
-            raise ConfigError(
-                f"run folder {str(self.run_dir)!r} already holds a checkpoint; pass train.resume=true to continue it "
-                "or train.overwrite=true to start again (the earlier run is moved to a previous-* subfolder)"
-            )
-        if self.cfg.train.overwrite and self.run_dir.is_dir() and any(self.run_dir.iterdir()):
-            # keep the earlier run, out of the way of the new one's logs and report
-            previous = self.run_dir / f"previous-{time.strftime('%Y%m%d-%H%M%S')}"
-            previous.mkdir()
-            for item in list(self.run_dir.iterdir()):
-                if not item.name.startswith("previous-") and item.name != "train.log":
-                    item.rename(previous / item.name)
-        if self.cfg.train.resume and not exists:
-            logging.getLogger(__name__).info("train.resume=true but no checkpoint in %s: starting a new run", self.run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        OmegaConf.save(self.cfg, self.run_dir / "config.yaml")
-
     # ------------------------------------------------------------------ checkpoints
     def _save(self) -> None:
+        """Buffer first, then the checkpoint that names it, then the buffers no checkpoint names.
+
+        A kill at any point leaves a checkpoint and the buffer saved with it: a newer buffer
+        without its checkpoint is never loaded (and is removed at the next start).
+        """
         base = self.env.base_env
-        save_checkpoint(self.run_dir / BUFFER, {"buffer": self.buffer.state_dict()})
+        buffer_file = None
+        if not self.learner.on_policy:
+            buffer_file = buffer_name(self.episodes)
+            save_checkpoint(self.run_dir / buffer_file, {"buffer": self.buffer.state_dict(), "episodes": self.episodes})
         save_checkpoint(self.checkpoint_path, {
-            "format": 1,
+            "format": 2,
             "config": OmegaConf.to_container(self.cfg, resolve=True),
             "learner": self.learner.state_dict(),
+            "buffer_file": buffer_file,
             "counters": {"episodes": self.episodes, "updates": self.updates, "update_credit": self.update_credit,
                          "elapsed": self.elapsed()},
             "recent": {key: list(values) for key, values in self.recent.items()},
@@ -175,9 +169,11 @@ class Trainer:
             "rng": {"torch": torch.get_rng_state(), "env": base.rng.get_state()},
             "actor_spec": {"n_uavs": base.n_uavs, "n_obstacles": base.n_obstacles, "obs_shape": list(base.observation_spec["agents", "observation"].shape[2:])},
         })
+        self.folder.remove_stale(keep=buffer_file)
+        (self.run_dir / LEGACY_BUFFER).unlink(missing_ok=True)
 
-    def _load(self) -> None:
-        state = load_checkpoint(self.checkpoint_path, map_location=self.cfg.device)
+    def _load(self, state: dict[str, Any]) -> None:
+        """Restore the run from its checkpoint (read only: nothing is written here)."""
         self.learner.load_state_dict(state["learner"])
         counters = state["counters"]
         self.episodes, self.updates = int(counters["episodes"]), int(counters["updates"])
@@ -188,13 +184,20 @@ class Trainer:
         self.best = dict(state["best"])
         torch.set_rng_state(state["rng"]["torch"])
         self.env.base_env.rng.set_state(state["rng"]["env"])
-        buffer_path = self.run_dir / BUFFER
-        if buffer_path.exists():
-            self.buffer.load_state_dict(load_checkpoint(buffer_path, map_location=self.cfg.device)["buffer"])
-        elif not self.learner.on_policy:
+        if self.learner.on_policy:
+            return
+        name = state.get("buffer_file", LEGACY_BUFFER)
+        buffer_path = self.run_dir / name if name else None
+        if buffer_path is not None and buffer_path.exists():
+            saved = load_checkpoint(buffer_path, map_location=self.cfg.device)
+            if name != LEGACY_BUFFER and saved.get("episodes") != self.episodes:
+                raise ValueError(f"{buffer_path} holds the buffer of episode {saved.get('episodes')}, "
+                                 f"but {self.checkpoint_path} is at episode {self.episodes}; they do not belong together")
+            self.buffer.load_state_dict(saved["buffer"])
+        else:
             logging.getLogger(__name__).warning(
-                "%s has no %s (train.keep_buffer=false removed it): resuming with an empty replay buffer",
-                self.run_dir, BUFFER)
+                "%s has no replay buffer (train.keep_buffer=false removed it): resuming with an empty replay buffer",
+                self.run_dir)
 
     # ------------------------------------------------------------------ loop
     def elapsed(self) -> float:
@@ -255,14 +258,18 @@ class Trainer:
     def run(self) -> dict[str, Any]:
         cfg = self.cfg
         self.start = time.perf_counter()
-        n = cfg.train.num_envs
         collector = make_collector(cfg, self.env, self.learner)
         bar = tqdm(total=cfg.train.episodes, initial=self.episodes, disable=not cfg.train.progress, unit="ep", dynamic_ncols=True)
         next_eval = (self.episodes // cfg.train.eval_every + 1) * cfg.train.eval_every
         next_ckpt = (self.episodes // cfg.train.checkpoint_every + 1) * cfg.train.checkpoint_every
         info: dict[str, float] = {}
         try:
-            for batch in collector:
+            # a run killed after its last checkpoint but before its summary only needs the test
+            for batch in (collector if self.episodes < cfg.train.episodes else ()):
+                if self.episodes + batch.shape[0] > cfg.train.episodes:
+                    # the last batch keeps only the episodes the budget asks for (the run is exactly
+                    # train.episodes long even when that is no multiple of train.num_envs)
+                    batch = batch[: cfg.train.episodes - self.episodes]
                 k = batch.shape[0]
                 self._log_episodes(batch)
                 self.episodes += k
@@ -296,8 +303,8 @@ class Trainer:
             collector.shutdown()
             bar.close()
         summary = self._summary(self._test())
-        if not cfg.train.keep_buffer:
-            (self.run_dir / BUFFER).unlink(missing_ok=True)  # after the summary: a kill before it leaves a resumable run
+        if not cfg.train.keep_buffer:  # after the summary: a kill before it leaves a resumable run
+            self.folder.remove_stale(keep=None)
         return summary
 
     def _summary(self, test: dict[str, Any]) -> dict[str, Any]:
@@ -334,22 +341,24 @@ def _std(values) -> float:
 
 
 def finished_summary(cfg: DictConfig) -> dict[str, Any] | None:
-    """The summary of a run folder that already completed this budget, else ``None``.
+    """The summary of a run folder that already completed this budget with this config, else ``None``.
 
-    Rerunning a sweep then skips finished runs instead of failing on their checkpoints.
+    Rerunning a sweep then skips finished runs instead of failing on their checkpoints;
+    a folder holding another config raises :class:`ConfigError` naming the keys that differ.
     """
-    path = Path(cfg.run_dir) / SUMMARY
-    if cfg.train.overwrite or not path.is_file():
-        return None
-    summary = json.loads(path.read_text())
-    return summary if summary.get("episodes", 0) >= cfg.train.episodes else None
+    folder = RunFolder(cfg.run_dir)
+    return folder.check(cfg) if folder.summary is not None else None
 
 
 def prepare(cfg: DictConfig) -> Trainer | dict[str, Any]:
-    """Validate and build one training job, or the summary of the finished run it repeats."""
+    """Validate and build one training job, or the summary of the finished run it repeats.
+
+    Nothing is written to the run folder unless every check passed.
+    """
     validate(cfg)
-    done = finished_summary(cfg)
-    return done if done is not None else Trainer(cfg)
+    folder = RunFolder(cfg.run_dir)
+    done = folder.check(cfg)
+    return done if done is not None else Trainer(cfg, folder)
 
 
 def train(cfg: DictConfig) -> dict[str, Any]:
@@ -363,7 +372,8 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     try:
         trainer = prepare(cfg)
-    except (ConfigError, ValueError, FileNotFoundError) as err:
+    except (ConfigError, ValueError, FileNotFoundError, RuntimeError, OSError) as err:
+        remove_if_empty(cfg.run_dir, stop=Path.cwd())  # Hydra made the folder before validation
         print(f"code-train: error: {err}", file=sys.stderr)
         sys.exit(2)
     if isinstance(trainer, dict):

@@ -17,6 +17,16 @@ hydra:
     dir: runs/${env.name}-${reward}/${algo.name}/seed${seed}
   sweep:
     dir: runs/multirun
-    subdir: ${env.name}-${reward}/${algo.name}/seed${seed}
+    # seed<seed>-<hash>: the hash (code_torchrl.config.config_hash) covers every key except
+    # the budget ones (train.episodes, train.resume, ...), so each configuration of a sweep
+    # gets its own folder and a longer budget finds the same one
+    subdir: ${env.name}-${reward}/${algo.name}/seed${seed}-${code_config_hash:}
   job:
     chdir: false
+  # nothing is written before the command is validated: code-train saves config.yaml itself,
+  # and train.log is only opened when something is logged
+  output_subdir: null
+  job_logging:
+    handlers:
+      file:
+        delay: true

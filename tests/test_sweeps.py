@@ -27,8 +27,8 @@ def test_multirun_writes_one_folder_per_run_and_rerun_skips(tmp_path, launcher):
                         else "hydra_plugins.hydra_submitit_launcher")
     first = sweep(tmp_path, launcher)
     assert first.returncode == 0, first.stderr[-2000:]
-    summaries = sorted(tmp_path.glob("2u1o-ave/code/seed*/summary.json"))
-    assert [p.parent.name for p in summaries] == ["seed0", "seed1"]
+    summaries = sorted(tmp_path.glob("2u1o-ave/code/seed*-*/summary.json"))
+    assert [p.parent.name.split("-")[0] for p in summaries] == ["seed0", "seed1"]
     stamps = [p.stat().st_mtime_ns for p in summaries]
     assert all(json.loads(p.read_text())["episodes"] >= 8 for p in summaries)
     second = sweep(tmp_path, launcher)

@@ -67,8 +67,8 @@ def test_finished_run_drops_its_buffer_only_when_asked(tmp_path, caplog):
     kept, dropped = tmp_path / "kept", tmp_path / "dropped"
     train(make_cfg(kept, "train.episodes=24"))
     train(make_cfg(dropped, "train.episodes=24", "train.keep_buffer=false"))
-    assert (kept / "buffer.pt").is_file()
-    assert not (dropped / "buffer.pt").exists() and (dropped / "checkpoint.pt").is_file()
+    assert [p.name for p in kept.glob("buffer*.pt")] == ["buffer-000000024.pt"]
+    assert not list(dropped.glob("buffer*.pt")) and (dropped / "checkpoint.pt").is_file()
     with caplog.at_level("WARNING"):
         extended = train(make_cfg(dropped, "train.episodes=48", "train.resume=true"))
     assert extended["episodes"] >= 48 and "empty replay buffer" in caplog.text
@@ -77,6 +77,8 @@ def test_finished_run_drops_its_buffer_only_when_asked(tmp_path, caplog):
 def test_existing_run_folder_is_not_overwritten_silently(tmp_path):
     train(make_cfg(tmp_path, "train.episodes=8", "train.warmup_episodes=100"))
     with pytest.raises(ValueError, match="train.resume=true"):
+        Trainer(make_cfg(tmp_path, "train.warmup_episodes=100"))
+    with pytest.raises(ValueError, match=r"another config \(train.warmup_episodes: 100 -> 8\)"):
         Trainer(make_cfg(tmp_path))
 
 

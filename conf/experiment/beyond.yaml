@@ -12,7 +12,7 @@ hydra:
       seed: 0,1,2
   sweep:
     dir: runs/beyond
-    subdir: ${env.name}-${reward}/${algo.name}/seed${seed}
+    subdir: ${env.name}-${reward}/${algo.name}/seed${seed}-${code_config_hash:}
 
 train:
   episodes: 1500

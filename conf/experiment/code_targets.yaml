@@ -10,7 +10,7 @@ hydra:
       seed: 0,1,2
   sweep:
     dir: runs/results
-    subdir: ${env.name}-${reward}/${algo.name}-${algo.actor_update}/seed${seed}
+    subdir: ${env.name}-${reward}/${algo.name}-${algo.actor_update}/seed${seed}-${code_config_hash:}
 
 train:
   episodes: 1500

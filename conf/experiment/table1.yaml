@@ -3,7 +3,7 @@
 #   code-train -m +experiment=table1                                      # sequential
 #   code-train -m +experiment=table1 hydra/launcher=local_parallel        # 2 runs at a time
 #   code-report runs/table1
-# Each run writes runs/table1/<env>-<reward>/<algo>/seed<seed>; rerunning the sweep skips
+# Each run writes runs/table1/<env>-<reward>/<algo>/seed<seed>-<config hash>; rerunning the sweep skips
 # finished runs (train.resume=true continues interrupted ones).
 #
 # Budget: 1500 episodes per run, exploration annealed over the first 1000 — the budget at
@@ -20,7 +20,7 @@ hydra:
       seed: 0,1,2
   sweep:
     dir: runs/table1
-    subdir: ${env.name}-${reward}/${algo.name}/seed${seed}
+    subdir: ${env.name}-${reward}/${algo.name}/seed${seed}-${code_config_hash:}
 
 train:
   episodes: 1500
