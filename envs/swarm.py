@@ -378,6 +378,7 @@ class SwarmAvoidanceEnv(EnvBase):
             agents=Composite(action=Bounded(-1.0, 1.0, (B, n, 1), device=dev), shape=(B, n), device=dev),
             shape=(B,), device=dev,
         )
+        self._action_shape = torch.Size((B, n, 1))  # checked on every step: one Size comparison
         self.reward_spec = Composite(
             agents=Composite(reward=Unbounded((B, n, 1), device=dev), shape=(B, n), device=dev),
             shape=(B,), device=dev,
@@ -815,9 +816,13 @@ class SwarmAvoidanceEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         B, n, m = self.batch_size[0], self.n_uavs, self.n_obstacles
         ws, c = self._ws, self._ws.c
+        action = tensordict.get(("agents", "action"))
+        if action.shape != self._action_shape:
+            raise ValueError(f"SwarmAvoidanceEnv.step: ('agents', 'action') has shape {list(action.shape)}; "
+                             f"allowed: {list(self._action_shape)} (batch, UAVs, 1), as action_spec says")
         if self.use_scalar_step and tensordict.get("_step", None) is None:
-            return self._step_scalar(tensordict.get(("agents", "action")))
-        action = tensordict.get(("agents", "action")).view(B, n)
+            return self._step_scalar(action)
+        action = action.view(B, n)
         if not math.isfinite(float(action.sum())) and not bool(torch.isfinite(action).all()):
             raise ValueError("SwarmAvoidanceEnv.step: action contains NaN or inf; allowed: finite values in [-1, 1]")
         partial = tensordict.get("_step", None)

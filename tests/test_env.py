@@ -142,6 +142,19 @@ def test_nan_action_raises_and_out_of_range_is_clamped():
     assert (a.step(ta)["next"] == b.step(tb)["next"]).all()
 
 
+@pytest.mark.parametrize("B", [1, 4])  # B = 1 takes the scalar step path, B > 1 the batched one
+@pytest.mark.parametrize("extra", [1, -1])
+def test_action_of_the_wrong_shape_raises_one_line(B, extra):
+    from tensordict import TensorDict
+
+    n = 3
+    env = SwarmAvoidanceEnv(n, 2, batch_size=B, seed=0)
+    td = env.reset().exclude("agents")
+    td["agents"] = TensorDict({"action": torch.zeros(B, n + extra, 1)}, batch_size=[B])
+    with pytest.raises(ValueError, match=rf"has shape \[{B}, {n + extra}, 1\]; allowed: \[{B}, {n}, 1\]"):
+        env.step(td)
+
+
 # ----------------------------------------------------------------------------- swept collisions
 def _crossing():
     """Two points that pass 5 m apart mid-step but are 11.2 m apart at both step ends."""
