@@ -42,7 +42,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from code_torchrl.config import EnvConfig
+from code_torchrl.config import ConfigError, EnvConfig, check_device
 from code_torchrl.planners import PLANNERS, ActorPolicy, Policy, make_planner
 
 PAPER_TABLE2 = {
@@ -126,10 +126,22 @@ class FigureConfig:
     out_dir: str = "."
 
 
+def config_group_options(group: str) -> str:
+    """The options of a config group in ``conf/`` (``2u1o, 3u2o, ...``), for the ``--help`` text."""
+    from importlib import resources
+
+    names = (p.name.removesuffix(".yaml") for p in resources.files("code_torchrl.conf").joinpath(group).iterdir())
+    return ", ".join(sorted(name for name in names if not name.startswith("_") and name != "__init__.py"))
+
+
 def register_eval_configs() -> None:
     cs = ConfigStore.instance()
     cs.store(name="eval_schema", node=EvalConfig)
     cs.store(name="figure_schema", node=FigureConfig)
+    if not OmegaConf.has_resolver("code_group_options"):
+        # --help of code-eval and the figures lists only the groups they use (conf/ also holds
+        # code-train's algo/ and experiment/, which would do nothing here)
+        OmegaConf.register_new_resolver("code_group_options", config_group_options)
 
 
 register_eval_configs()
@@ -197,6 +209,26 @@ def check_policies(cfg: Any) -> None:
                 raise EvalError("policy 'orca' needs the RVO2 library: pip install -c constraints.txt -e '.[orca]'") from None
     if cfg.episodes < 1 or cfg.batch_envs < 1 or cfg.threads < 1:
         raise EvalError(f"episodes={cfg.episodes}, batch_envs={cfg.batch_envs}, threads={cfg.threads}: all must be >= 1")
+
+
+def check_device_and_out_dir(cfg: Any) -> None:
+    """A usable ``device`` and an ``out_dir`` that is or can become a folder, before any episode runs."""
+    try:
+        check_device(cfg.device)
+    except ConfigError as err:
+        raise EvalError(str(err)) from None
+    check_out_dir(cfg.out_dir)
+
+
+def check_out_dir(out_dir: str) -> None:
+    """``out_dir`` must be a folder that exists or can be made: checked before any episode runs."""
+    path = Path(out_dir).absolute()
+    existing = next(p for p in (path, *path.parents) if p.exists())
+    if not existing.is_dir():
+        raise EvalError(f"out_dir={str(out_dir)!r} is invalid: {str(existing)!r} is a file, not a folder; "
+                        "allowed: an existing folder or a new one")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise EvalError(f"out_dir={str(out_dir)!r} is invalid: {str(existing)!r} is not writable; allowed: a writable folder")
 
 
 def make_eval_env(cfg: Any, batch: int, seed: int, policy: Policy, record: bool = False):
@@ -327,6 +359,7 @@ def markdown_table(results: dict[str, dict[str, Any]], scenario: str, reward: st
 def run_evaluation(cfg: Any) -> dict[str, Any]:
     """Evaluate every policy of ``cfg`` and write ``results.json`` and ``table.md`` to ``cfg.out_dir``."""
     check_policies(cfg)
+    check_device_and_out_dir(cfg)
     torch.set_num_threads(int(cfg.threads))
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -364,11 +397,17 @@ def run_evaluation(cfg: Any) -> dict[str, Any]:
 @hydra.main(version_base="1.3", config_path="pkg://code_torchrl.conf", config_name="eval")
 def main(cfg: DictConfig) -> None:
     logging.getLogger("torchrl").setLevel(logging.WARNING)
+    from hydra.core.hydra_config import HydraConfig
+
+    from code_torchrl.runfolder import remove_if_empty
+
     try:
         payload = run_evaluation(cfg)
-    except (EvalError, ValueError, FileNotFoundError, RuntimeError) as err:
+    except (EvalError, ValueError, FileNotFoundError, RuntimeError, OSError) as err:
         print(f"code-eval: error: {err}", file=sys.stderr)
         sys.exit(2)
+    finally:  # Hydra makes its run folder before anything is checked; out_dir=elsewhere leaves it empty
+        remove_if_empty(HydraConfig.get().runtime.output_dir, stop=Path.cwd())
     out = Path(cfg.out_dir)
     print(markdown_table(payload["results"], payload["scenario"], payload["reward"]), end="")
     print(f"code-eval: wrote {out / 'results.json'} and {out / 'table.md'}")

@@ -29,3 +29,24 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+  help:
+    app_name: code-eval
+    template: |
+      ${hydra.help.header}
+      == Configuration groups ==
+      Compose your configuration from those groups (group=option)
+
+      env: ${code_group_options:env}
+
+      == Config ==
+      Override anything in the config (foo.bar=value)
+
+      $CONFIG
+
+      ${hydra.help.footer}
+  # nothing is written before the request is checked (results.json records the config)
+  output_subdir: null
+  job_logging:
+    handlers:
+      file:
+        delay: true

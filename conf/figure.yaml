@@ -24,3 +24,18 @@ hydra:
     dir: runs/figures/${env.name}-seed${seed}
   job:
     chdir: false
+  help:
+    app_name: python -m code_torchrl.figures
+    template: |
+      ${hydra.help.header}
+      == Configuration groups ==
+      Compose your configuration from those groups (group=option)
+
+      env: ${code_group_options:env}
+
+      == Config ==
+      Override anything in the config (foo.bar=value)
+
+      $CONFIG
+
+      ${hydra.help.footer}

@@ -121,3 +121,23 @@ def test_trajectory_figure_png_and_gif(tmp_path):
     png, gif = Path(written["png"]), Path(written["gif"])
     assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
     assert gif.read_bytes()[:3] == b"GIF"
+
+
+def test_out_dir_below_a_file_is_one_line_and_writes_nothing(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    (tmp_path / "file").write_text("x")
+    bad = subprocess.run(
+        [sys.executable, "-m", "code_torchrl.evaluate", "env=2u1o", "policies=[straight]", "episodes=2", "progress=false",
+         f"out_dir={tmp_path / 'file' / 'sub'}"], capture_output=True, text=True, cwd=tmp_path, env=env)
+    assert bad.returncode == 2
+    lines = bad.stderr.strip().splitlines()
+    assert len(lines) == 1 and "out_dir=" in lines[0] and "is a file, not a folder" in lines[0], bad.stderr
+    assert [p.name for p in tmp_path.iterdir()] == ["file"]  # not even Hydra's runs/eval/... folder
+
+
+def test_help_lists_only_the_groups_code_eval_uses(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.run([sys.executable, "-m", "code_torchrl.evaluate", "--help"], capture_output=True, text=True,
+                          cwd=tmp_path, env=env)
+    assert proc.returncode == 0 and "env: 2u1o, 3u2o, 5u3o, 8u4o" in proc.stdout
+    assert "algo:" not in proc.stdout and "experiment:" not in proc.stdout
