@@ -77,22 +77,50 @@ def read_scalars(tb_dir: Path, tag: str) -> list[float]:
     return [points[step] for step in sorted(points)]
 
 
-def find_runs(root: Path) -> list[Run]:
+def _run_of(run_dir: Path, cfg_path: Path) -> Run:
+    """The run described by ``config.yaml``; ``ValueError`` naming what is wrong with it."""
     import yaml
 
+    try:
+        cfg = yaml.safe_load(cfg_path.read_text())
+    except yaml.YAMLError as err:
+        raise ValueError(f"config.yaml is not valid YAML ({str(err).splitlines()[0]})") from None
+    if not isinstance(cfg, dict):
+        raise ValueError("config.yaml is not a mapping of settings")
+    try:
+        algo = cfg["algo"]["name"]
+        if algo in ("code", "naive_default"):
+            algo += f"[{cfg['algo'].get('actor_update')}]"  # the two actor updates are different learners
+        run = Run(run_dir, cfg["env"]["name"], cfg["reward"], algo, int(cfg["seed"]))
+    except KeyError as err:
+        raise ValueError(f"config.yaml has no {err} (expected algo.name, env.name, reward and seed)") from None
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"config.yaml has an unusable algo.name, env.name, reward or seed ({err})") from None
+    summary_path = run_dir / "summary.json"
+    try:
+        run.summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
+    except ValueError as err:
+        raise ValueError(f"summary.json is not valid JSON ({err})") from None
+    return run
+
+
+def find_runs(root: Path, skipped: list[str] | None = None) -> list[Run]:
+    """The runs below ``root``; a run whose files cannot be read is left out with a warning on
+    stderr (and in ``skipped``), so one damaged folder does not stop the report."""
     runs = []
     for cfg_path in sorted(root.rglob("config.yaml")):
         run_dir = cfg_path.parent
         if not (run_dir / "tensorboard").is_dir() or any(p.startswith("previous-") for p in run_dir.parts):
             continue
-        cfg = yaml.safe_load(cfg_path.read_text())
-        algo = cfg["algo"]["name"]
-        if algo in ("code", "naive_default"):
-            algo += f"[{cfg['algo'].get('actor_update')}]"  # the two actor updates are different learners
-        run = Run(run_dir, cfg["env"]["name"], cfg["reward"], algo, int(cfg["seed"]))
+        try:
+            run = _run_of(run_dir, cfg_path)
+        except ValueError as err:
+            note = f"{run_dir.relative_to(root) if run_dir != root else run_dir}: {err}"
+            print(f"code-report: warning: skipped {note}", file=sys.stderr)
+            if skipped is not None:
+                skipped.append(note)
+            continue
         run.rewards = read_scalars(run_dir / "tensorboard", REWARD_TAG)
-        summary_path = run_dir / "summary.json"
-        run.summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
         runs.append(run)
     return runs
 
@@ -295,9 +323,12 @@ def test_metric_tables(finished: list[Run]) -> str:
 
 
 def report(root: Path, out: Path | None = None, last: int = 100, window: int = 100) -> str:
-    if not root.is_dir():
+    if not root.exists():
         raise FileNotFoundError(f"run folder {str(root)!r} does not exist")
-    runs = find_runs(root)
+    if not root.is_dir():
+        raise NotADirectoryError(f"{str(root)!r} is not a directory; allowed: a folder holding code-train runs")
+    skipped: list[str] = []
+    runs = find_runs(root, skipped)
     if not runs:
         raise ValueError(f"no runs under {str(root)!r}: expected folders with config.yaml and tensorboard/ (written by code-train)")
     out = out or root / "report"
@@ -311,6 +342,8 @@ def report(root: Path, out: Path | None = None, last: int = 100, window: int = 1
                      + ", ".join(f"{r.path.relative_to(root)} ({len(r.rewards)} episodes)" for r in unfinished))
     if empty:
         notes.append("without any logged episode (left out): " + ", ".join(str(r.path.relative_to(root)) for r in empty))
+    if skipped:
+        notes.append("unreadable (left out): " + "; ".join(skipped))
     text = "## Table 1\n\n" + table1(used, last, out)
     beside = paper_comparison(used, last, out)
     if beside:
@@ -337,7 +370,7 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(f"--{name}={getattr(args, name)} is invalid; allowed: an integer >= 1")
     try:
         text = report(args.run_dir, args.out, args.last, args.window)
-    except (FileNotFoundError, ValueError) as err:
+    except (OSError, ValueError) as err:
         print(f"code-report: error: {err}", file=sys.stderr)
         sys.exit(2)
     print(text)

@@ -60,3 +60,28 @@ def test_rerun_of_finished_run_is_skipped_and_overwrite_keeps_the_old_one(sweep)
     train(make_cfg(run, "seed=0", "train.episodes=8", "train.eval_every=8", "train.overwrite=true"))
     previous = [p for p in run.iterdir() if p.name.startswith("previous-")]
     assert len(previous) == 1 and (previous[0] / "checkpoint.pt").is_file()
+
+
+def test_unreadable_runs_are_skipped_with_a_warning_and_the_report_comes_out(sweep, tmp_path, capsys):
+    import shutil
+
+    root = tmp_path / "runs"
+    shutil.copytree(sweep / "2u1o-ave/code/seed0", root / "good")
+    for name, text in (("no_algo", "env: {name: 2u1o}\nreward: ave\nseed: 0\n"), ("bad_yaml", "algo: [unclosed\n")):
+        (root / name / "tensorboard").mkdir(parents=True)
+        (root / name / "config.yaml").write_text(text)
+    report_main([str(root), "--out", str(tmp_path / "out"), "--window", "4"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("code-report: warning: skipped ") for line in err)
+    assert "bad_yaml: config.yaml is not valid YAML" in err[0] and "no_algo: config.yaml has no 'algo'" in err[1]
+    text = (tmp_path / "out" / "report.md").read_text()
+    assert "(n=1)" in text and "unreadable (left out): bad_yaml" in text
+
+
+def test_report_of_a_plain_file_says_it_is_not_a_directory(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(SystemExit) as exit_info:
+        report_main([str(tmp_path / "file")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not a directory" in err[0]
