@@ -82,6 +82,13 @@ def test_existing_run_folder_is_not_overwritten_silently(tmp_path):
         Trainer(make_cfg(tmp_path))
 
 
+def test_run_is_exactly_the_episodes_asked_for(tmp_path):
+    summary = train(make_cfg(tmp_path, "train.episodes=12", "train.eval_every=12", "train.checkpoint_every=12"))
+    assert summary["episodes"] == 12  # num_envs is 8: the second batch gives only 4 of its episodes
+    assert [step for step, _ in tb_scalars(tmp_path, "train/episode_reward")] == list(range(12))
+    assert load_checkpoint(tmp_path / "buffer-000000012.pt")["buffer"]["filled"] == 12
+
+
 def test_same_seed_same_learning_curve(tmp_path):
     a = train(make_cfg(tmp_path / "a", "train.episodes=24"))
     b = train(make_cfg(tmp_path / "b", "train.episodes=24"))
@@ -97,6 +104,8 @@ def test_same_seed_same_learning_curve(tmp_path):
         ("algo.actor_update=sgd", "algo.actor_update='sgd' is invalid"),
         ("env.d_obs=-1", "d_obs=-1.0 is invalid"),
         ("algo.gamma=1.5", "algo.gamma=1.5 is invalid"),
+        pytest.param("device=cuda", "device='cuda' is invalid; allowed: cpu (torch.cuda.is_available() is False",
+                     marks=pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is there")),
     ],
 )
 def test_bad_values_fail_in_one_line_before_work(tmp_path, override, message):
@@ -107,7 +116,7 @@ def test_bad_values_fail_in_one_line_before_work(tmp_path, override, message):
     assert proc.returncode == 2, proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and message in lines[0], proc.stderr
-    assert not (tmp_path / "checkpoint.pt").exists()
+    assert list(tmp_path.iterdir()) == []  # no config.yaml, train.log or .hydra/ either
 
 
 def test_interrupted_checkpoint_write_keeps_previous_file(tmp_path, monkeypatch):
