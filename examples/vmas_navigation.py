@@ -1,5 +1,6 @@
 """CoDe on VMAS's ``navigation`` scenario through TorchRL's own ``VmasEnv``, in one file.
 
+    pip install -c constraints.txt -e ".[vmas]"     # VMAS, the example's one extra dependency
     python examples/vmas_navigation.py --agents 3 --envs 32 --episodes 1280 --max-steps 50
 
 Every agent steers a 2-D force towards its own goal while avoiding the others. The

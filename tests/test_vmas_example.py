@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("vmas")
+pytest.importorskip("vmas", reason="the VMAS example needs the vmas extra: pip install -c constraints.txt -e '.[vmas]'")
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "vmas_navigation.py"
 
