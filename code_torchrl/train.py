@@ -2,7 +2,7 @@
 
     code-train                                   # CoDe on 2U1O, r_ave, seed 0
     code-train env=3u2o reward=min algo=vdn      # any scenario × reward × algorithm
-    code-train -m seed=0,1,2                     # a multirun, one folder per run
+    code-train -m seed=0,1,2                     # a multirun, one folder per configuration
     code-train train.resume=true                 # continue the run in the same folder
 
 Data path: a ``Collector`` over the batched ``SwarmAvoidanceEnv`` yields complete
