@@ -103,6 +103,10 @@ class RunFolder:
     # ------------------------------------------------------------------ writes
     def commit(self, cfg: DictConfig) -> None:
         """The first write of a validated command: move an old run aside or clean up, then save the config."""
+        if self.path.is_dir():
+            removed = self.remove_stale(keep=self.buffer_file())
+            if removed:
+                log.info("%s: removed %s (left by an interrupted run)", self.path, ", ".join(sorted(removed)))
         if cfg.train.overwrite and self.path.is_dir() and any(self.path.iterdir()):
             # keep the earlier run, out of the way of the new one's logs and report
             previous = self.path / f"previous-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -111,10 +115,6 @@ class RunFolder:
                 if not item.name.startswith("previous-") and item.name != "train.log":
                     item.rename(previous / item.name)
             self.checkpoint = None
-        elif self.path.is_dir():
-            removed = self.remove_stale(keep=self.buffer_file())
-            if removed:
-                log.info("%s: removed %s (left by an interrupted run)", self.path, ", ".join(sorted(removed)))
         if cfg.train.resume and self.checkpoint is None:
             log.info("train.resume=true but no checkpoint in %s: starting a new run", self.path)
         self.path.mkdir(parents=True, exist_ok=True)
