@@ -16,6 +16,7 @@ from omegaconf import DictConfig, OmegaConf
 
 ALGORITHMS = ("code", "naive_default", "maddpg", "vdn", "iql", "shapley", "coma")
 REWARDS = ("ave", "min")
+LOGGERS = ("tensorboard", "csv")  # TorchRL loggers that write to the run folder (the project stays wandb-free)
 
 
 @dataclass
@@ -134,6 +135,7 @@ class Config:
     reward: str = "ave"
     seed: int = 0
     device: str = "cpu"
+    logger: str = "tensorboard"  # TorchRL's get_logger: tensorboard | csv
     run_dir: str = "."
 
 
@@ -170,9 +172,16 @@ def comparable(cfg: Any) -> dict[str, Any]:
     return {key: value for key, value in flat.items() if key not in BUDGET_KEYS and not key.startswith("hydra.")}
 
 
+def comparable_saved(saved: Any) -> dict[str, Any]:
+    """:func:`comparable` of a saved config, a key it lacks (a run made before the key existed)
+    taken at its schema default: adding a setting whose default keeps the old behaviour
+    does not set old runs apart."""
+    return {**comparable(OmegaConf.structured(Config)), **comparable(saved)}
+
+
 def config_diff(saved: Any, requested: Any) -> list[str]:
     """``key: saved -> requested`` for every non-budget key that differs, sorted by key."""
-    a, b = comparable(saved), comparable(requested)
+    a, b = comparable_saved(saved), comparable(requested)
     missing = "(absent)"
     return [f"{key}: {a.get(key, missing)!r} -> {b.get(key, missing)!r}"
             for key in sorted(set(a) | set(b)) if a.get(key, missing) != b.get(key, missing)]
@@ -232,6 +241,7 @@ def validate(cfg: Any) -> None:
     _check(cfg.algo.critic_features in ("raw", "ego"), "algo.critic_features", cfg.algo.critic_features, "raw | ego")
     _check(cfg.algo.actor_update in ("dpg", "stochastic"), "algo.actor_update", cfg.algo.actor_update, "dpg | stochastic")
     check_device(cfg.device)
+    _check(cfg.logger in LOGGERS, "logger", cfg.logger, " | ".join(LOGGERS))
     positive = {
         "algo.num_samples": cfg.algo.num_samples, "algo.batch_episodes": cfg.algo.batch_episodes,
         "algo.buffer_episodes": cfg.algo.buffer_episodes, "algo.actor_lr": cfg.algo.actor_lr,

@@ -13,6 +13,7 @@ losses and ε go to TensorBoard, checkpoints and a JSON summary to the run folde
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import math
@@ -28,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.envs import Compose, InitTracker, TransformedEnv
-from torchrl.record.loggers.tensorboard import TensorboardLogger
+from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from code_torchrl.algorithms import Learner, build_learner
@@ -40,6 +41,13 @@ from code_torchrl.evaluation import evaluate, summarise
 from code_torchrl.runfolder import CHECKPOINT, LEGACY_BUFFER, SUMMARY, RunFolder, buffer_name, remove_if_empty
 
 EPISODE_SCALARS = ("episode_reward", "success", "collision", "min_dist_u2o", "min_dist_u2u", "energy", "steps")
+TIMERS = ("collection_s", "update_s", "evaluation_s")
+# final test metrics written beside the settings, so TensorBoard's HParams view links the two
+HPARAM_METRICS = {
+    "hparams/test_success_rate": ("eval", "success_rate"), "hparams/test_collision_rate": ("eval", "collision_rate"),
+    "hparams/test_episode_reward": ("eval", "episode_reward"), "hparams/test_last_success_rate": ("eval_last", "success_rate"),
+    "hparams/train_last100_reward_mean": ("train_last100_reward_mean", None),
+}
 
 register_configs()
 
@@ -133,6 +141,8 @@ class Trainer:
         self.updates = 0
         self.update_credit = 0.0
         self.elapsed_before = 0.0
+        self.frames = 0  # environment steps of the episodes trained on (counters/total_frames)
+        self.timers = dict.fromkeys(TIMERS, 0.0)
         self.recent = {key: deque(maxlen=100) for key in EPISODE_SCALARS}
         self.last_eval: dict[str, float] = {}
         self.first_success: dict[str, float] = {}
@@ -140,9 +150,10 @@ class Trainer:
         if cfg.train.resume and folder.checkpoint is not None:
             self._load(folder.checkpoint)
         folder.commit(cfg)  # the first write
-        self.logger = TensorboardLogger(exp_name="tensorboard", log_dir=str(self.run_dir))
-        if self.episodes == 0:
-            self.logger.log_hparams(flat_hparams(cfg))
+        # TorchRL's loggers: run_dir/tensorboard/ (events) or run_dir/csv/scalars/<tag>.csv
+        self.logger = get_logger(cfg.logger, logger_name=str(self.run_dir), experiment_name=cfg.logger)
+        if self.episodes == 0 and cfg.logger == "csv":
+            self.logger.log_hparams(flat_hparams(cfg))  # TensorBoard gets them with the test metrics at the end
 
     # ------------------------------------------------------------------ checkpoints
     def _save(self) -> None:
@@ -162,7 +173,7 @@ class Trainer:
             "learner": self.learner.state_dict(),
             "buffer_file": buffer_file,
             "counters": {"episodes": self.episodes, "updates": self.updates, "update_credit": self.update_credit,
-                         "elapsed": self.elapsed()},
+                         "elapsed": self.elapsed(), "frames": self.frames, "timers": dict(self.timers)},
             "recent": {key: list(values) for key, values in self.recent.items()},
             "first_success": dict(self.first_success),
             "best": dict(self.best),
@@ -178,6 +189,8 @@ class Trainer:
         counters = state["counters"]
         self.episodes, self.updates = int(counters["episodes"]), int(counters["updates"])
         self.update_credit, self.elapsed_before = float(counters["update_credit"]), float(counters["elapsed"])
+        self.frames = int(counters.get("frames", 0))  # checkpoints before format 2 have no frame count or timers
+        self.timers.update(counters.get("timers", {}))
         for key, values in state["recent"].items():
             self.recent[key].extend(values)
         self.first_success = dict(state["first_success"])
@@ -202,6 +215,21 @@ class Trainer:
     # ------------------------------------------------------------------ loop
     def elapsed(self) -> float:
         return self.elapsed_before + time.perf_counter() - self.start
+
+    @contextlib.contextmanager
+    def _timed(self, timer: str):
+        """Adds the block's wall time to ``self.timers[timer]`` (logged as ``time/<timer>``)."""
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timers[timer] += time.perf_counter() - start
+
+    def _log_counters(self) -> None:
+        """Frames and timers beside the episode axis, so runs of other batch sizes compare."""
+        self.logger.log_scalar("counters/total_frames", self.frames, step=self.episodes)
+        for key, value in self.timers.items():
+            self.logger.log_scalar(f"time/{key}", value, step=self.episodes)
 
     def _log_episodes(self, batch: TensorDictBase) -> None:
         metrics = episode_metrics(batch)
@@ -265,7 +293,12 @@ class Trainer:
         info: dict[str, float] = {}
         try:
             # a run killed after its last checkpoint but before its summary only needs the test
-            for batch in (collector if self.episodes < cfg.train.episodes else ()):
+            batches = iter(collector if self.episodes < cfg.train.episodes else ())
+            while True:
+                with self._timed("collection_s"):
+                    batch = next(batches, None)
+                if batch is None:
+                    break
                 if self.episodes + batch.shape[0] > cfg.train.episodes:
                     # the last batch keeps only the episodes the budget asks for (the run is exactly
                     # train.episodes long even when that is no multiple of train.num_envs)
@@ -273,26 +306,30 @@ class Trainer:
                 k = batch.shape[0]
                 self._log_episodes(batch)
                 self.episodes += k
+                self.frames += int(batch.get(MASK_KEY).sum())
                 self.learner.exploration.step(k)
-                if self.learner.on_policy:  # e.g. COMA: each fresh batch once, no replay buffer
-                    info = self.learner.update(batch)
-                    self.updates += 1
-                else:
-                    self.buffer.extend(batch)
-                    for _ in range(self._updates_for(k)):
-                        info = self.learner.update(self.buffer.sample())
+                with self._timed("update_s"):
+                    if self.learner.on_policy:  # e.g. COMA: each fresh batch once, no replay buffer
+                        info = self.learner.update(batch)
                         self.updates += 1
+                    else:
+                        self.buffer.extend(batch)
+                        for _ in range(self._updates_for(k)):
+                            info = self.learner.update(self.buffer.sample())
+                            self.updates += 1
+                    collector.update_policy_weights_()
                 if info:
                     for key, value in info.items():
                         self.logger.log_scalar(f"loss/{key}", value, step=self.episodes)
-                collector.update_policy_weights_()
+                self._log_counters()
                 bar.update(k)
                 bar.set_postfix(reward=f"{_mean(self.recent['episode_reward']):.2f}",
                                 success=f"{_mean(self.recent['success']):.2f}", eps=f"{float(self.learner.exploration.eps):.2f}")
                 finished = self.episodes >= cfg.train.episodes or (
                     cfg.train.time_budget_s > 0 and self.elapsed() >= cfg.train.time_budget_s)
                 if self.episodes >= next_eval or finished:
-                    self._evaluate()
+                    with self._timed("evaluation_s"):
+                        self._evaluate()
                     next_eval += cfg.train.eval_every
                 if self.episodes >= next_ckpt or finished:
                     self._save()
@@ -302,7 +339,10 @@ class Trainer:
         finally:
             collector.shutdown()
             bar.close()
-        summary = self._summary(self._test())
+        with self._timed("evaluation_s"):
+            test = self._test()
+        summary = self._summary(test)
+        self._log_final_hparams(summary)
         if not cfg.train.keep_buffer:  # after the summary: a kill before it leaves a resumable run
             self.folder.remove_stale(keep=None)
         return summary
@@ -320,11 +360,28 @@ class Trainer:
             "eval_best_episode": test["best_episode"],
             "validation_last": self.last_eval,
             "time_to_success_s": self.first_success,
+            "total_frames": self.frames,
+            "time_s": dict(self.timers),
             "checkpoint": str(self.checkpoint_path),
+            "logs": str(self.run_dir / self.cfg.logger),
             "tensorboard": str(self.run_dir / "tensorboard"),
         }
         save_json(self.run_dir / SUMMARY, summary)
         return summary
+
+
+    def _log_final_hparams(self, summary: dict[str, Any]) -> None:
+        """The settings with the final test metrics, one HParams session per finished budget
+        (``tensorboard/hparams-<episodes>``); the CSV logger got the settings at the start."""
+        if self.cfg.logger != "tensorboard":
+            return
+        metrics = {}
+        for tag, (key, sub) in HPARAM_METRICS.items():
+            value = summary.get(key)
+            value = value.get(sub) if isinstance(value, dict) else value
+            if isinstance(value, (int, float)) and math.isfinite(value):
+                metrics[tag] = float(value)
+        self.logger.experiment.add_hparams(flat_hparams(self.cfg), metrics, run_name=f"hparams-{self.episodes}")
 
 
 def _mean(values) -> float:

@@ -8,6 +8,7 @@ defaults:
 reward: ave          # ave | min (the paper's r_ave and r_min)
 seed: 0
 device: cpu          # cpu | cuda | cuda:N
+logger: tensorboard  # tensorboard (run_dir/tensorboard) | csv (run_dir/csv/scalars/*.csv)
 run_dir: ${hydra:runtime.output_dir}
 
 hydra:

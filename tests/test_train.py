@@ -89,6 +89,31 @@ def test_run_is_exactly_the_episodes_asked_for(tmp_path):
     assert load_checkpoint(tmp_path / "buffer-000000012.pt")["buffer"]["filled"] == 12
 
 
+def test_frames_timers_and_final_test_metrics_in_the_hparams(tmp_path):
+    summary = train(make_cfg(tmp_path, "train.episodes=16", "train.eval_every=16"))
+    steps = [value for _, value in tb_scalars(tmp_path, "train/steps")]
+    frames = tb_scalars(tmp_path, "counters/total_frames")
+    assert [step for step, _ in frames] == [8, 16] and frames[-1][1] == sum(steps) == summary["total_frames"]
+    for timer in ("collection_s", "update_s", "evaluation_s"):
+        values = [value for _, value in tb_scalars(tmp_path, f"time/{timer}")]
+        assert values == sorted(values) and summary["time_s"][timer] >= values[-1] - 1e-4 and values[0] >= 0  # float32 events
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    session = EventAccumulator(str(tmp_path / "tensorboard" / "hparams-16"))
+    session.Reload()
+    assert session.Scalars("hparams/test_success_rate")[0].value == pytest.approx(summary["eval"]["success_rate"])
+    assert "_hparams_/session_start_info" in session.PluginTagToContent("hparams")  # the HParams view's session
+
+
+def test_csv_logger_writes_the_same_scalars(tmp_path):
+    summary = train(make_cfg(tmp_path, "logger=csv", "train.episodes=16", "train.eval_every=16"))
+    scalars = tmp_path / "csv" / "scalars"
+    rows = (scalars / "train" / "episode_reward.csv").read_text().splitlines()
+    assert [int(row.split(",")[0]) for row in rows] == list(range(16))
+    assert (scalars / "counters" / "total_frames.csv").read_text().splitlines()[-1] == f"16,{float(summary['total_frames'])}"
+    assert (scalars / "eval" / "success_rate.csv").is_file() and not (tmp_path / "tensorboard").exists()
+
+
 def test_same_seed_same_learning_curve(tmp_path):
     a = train(make_cfg(tmp_path / "a", "train.episodes=24"))
     b = train(make_cfg(tmp_path / "b", "train.episodes=24"))
@@ -104,6 +129,7 @@ def test_same_seed_same_learning_curve(tmp_path):
         ("algo.actor_update=sgd", "algo.actor_update='sgd' is invalid"),
         ("env.d_obs=-1", "d_obs=-1.0 is invalid"),
         ("algo.gamma=1.5", "algo.gamma=1.5 is invalid"),
+        ("logger=wandb", "logger='wandb' is invalid; allowed: tensorboard | csv"),
         pytest.param("device=cuda", "device='cuda' is invalid; allowed: cpu (torch.cuda.is_available() is False",
                      marks=pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is there")),
     ],
