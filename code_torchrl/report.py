@@ -1,7 +1,7 @@
 """``code-report RUN_DIR``: Table 1, learning curves and evaluation summary of a sweep.
 
-Reads every run below ``RUN_DIR`` (a folder with ``config.yaml`` and TensorBoard events,
-as ``code-train`` writes them) with TensorBoard's own event reader, groups runs by
+Reads every run below ``RUN_DIR`` (a folder with ``config.yaml`` and TensorBoard events
+or TorchRL CSV scalars, as ``code-train`` writes them with ``logger=tensorboard|csv``), groups runs by
 scenario × reward × algorithm and aggregates over seeds:
 
 * ``table1.md`` / ``table1.csv``: mean ± std across seeds of each run's mean training
@@ -57,6 +57,7 @@ class Run:
     seed: int
     rewards: list[float] = field(default_factory=list)
     summary: dict | None = None
+    config: dict = field(default_factory=dict)
 
     @property
     def group(self) -> tuple[str, str]:
@@ -77,6 +78,25 @@ def read_scalars(tb_dir: Path, tag: str) -> list[float]:
     return [points[step] for step in sorted(points)]
 
 
+def read_csv_scalars(csv_dir: Path, tag: str) -> list[float]:
+    """Values of ``tag`` from TorchRL's CSV logger (``csv/scalars/<tag>.csv``: ``step,value`` rows), by step."""
+    path = csv_dir / "scalars" / f"{tag}.csv"
+    points: dict[int, float] = {}
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            step, _, value = line.partition(",")
+            if value:
+                points[int(step)] = float(value)  # a resumed run re-logs the episodes after its checkpoint: last wins
+    return [points[step] for step in sorted(points)]
+
+
+def read_run_scalars(run_dir: Path, tag: str) -> list[float]:
+    """``tag`` of a run logged with ``logger=tensorboard`` (``tensorboard/``) or ``logger=csv`` (``csv/``)."""
+    if (run_dir / "tensorboard").is_dir():
+        return read_scalars(run_dir / "tensorboard", tag)
+    return read_csv_scalars(run_dir / "csv", tag)
+
+
 def _run_of(run_dir: Path, cfg_path: Path) -> Run:
     """The run described by ``config.yaml``; ``ValueError`` naming what is wrong with it."""
     import yaml
@@ -91,7 +111,7 @@ def _run_of(run_dir: Path, cfg_path: Path) -> Run:
         algo = cfg["algo"]["name"]
         if algo in ("code", "naive_default"):
             algo += f"[{cfg['algo'].get('actor_update')}]"  # the two actor updates are different learners
-        run = Run(run_dir, cfg["env"]["name"], cfg["reward"], algo, int(cfg["seed"]))
+        run = Run(run_dir, cfg["env"]["name"], cfg["reward"], algo, int(cfg["seed"]), config=cfg)
     except KeyError as err:
         raise ValueError(f"config.yaml has no {err} (expected algo.name, env.name, reward and seed)") from None
     except (TypeError, ValueError) as err:
@@ -110,7 +130,8 @@ def find_runs(root: Path, skipped: list[str] | None = None) -> list[Run]:
     runs = []
     for cfg_path in sorted(root.rglob("config.yaml")):
         run_dir = cfg_path.parent
-        if not (run_dir / "tensorboard").is_dir() or any(p.startswith("previous-") for p in run_dir.parts):
+        logged = (run_dir / "tensorboard").is_dir() or (run_dir / "csv").is_dir()
+        if not logged or any(p.startswith("previous-") for p in run_dir.parts):
             continue
         try:
             run = _run_of(run_dir, cfg_path)
@@ -120,7 +141,7 @@ def find_runs(root: Path, skipped: list[str] | None = None) -> list[Run]:
             if skipped is not None:
                 skipped.append(note)
             continue
-        run.rewards = read_scalars(run_dir / "tensorboard", REWARD_TAG)
+        run.rewards = read_run_scalars(run_dir, REWARD_TAG)
         runs.append(run)
     return runs
 
@@ -152,11 +173,12 @@ def _algos(runs: list[Run]) -> list[str]:
 
 
 def _fmt(values: list[float]) -> str:
+    """``mean ± std`` across values; one value alone has no spread to show."""
     if not values:
         return "—"
-    mean = statistics.fmean(values)
-    std = statistics.stdev(values) if len(values) > 1 else 0.0
-    return f"{mean:.2f} ± {std:.2f}"
+    if len(values) == 1:
+        return f"{values[0]:.2f}"
+    return f"{statistics.fmean(values):.2f} ± {statistics.stdev(values):.2f}"
 
 
 def _cells(runs: list[Run]) -> dict[tuple, list[Run]]:
@@ -166,6 +188,20 @@ def _cells(runs: list[Run]) -> dict[tuple, list[Run]]:
         if r.rewards:
             cells[(r.group, r.algo)].append(r)
     return cells
+
+
+def pooled_config_differences(runs: list[Run]) -> list[str]:
+    """One line per table cell whose seeds were run with different settings (seed and budget keys aside)."""
+    from code_torchrl.config import comparable_saved
+
+    lines = []
+    for (group, algo), chosen in sorted(_cells(runs).items()):
+        configs = [comparable_saved({k: v for k, v in r.config.items() if k != "seed"}) for r in chosen]
+        keys = sorted({key for c in configs for key in c if len({repr(other.get(key)) for other in configs}) > 1})
+        if keys:
+            values = "; ".join(f"{key} ({' | '.join(sorted({repr(c.get(key)) for c in configs}))})" for key in keys)
+            lines.append(f"{_setting(group)} {algo} pools {len(chosen)} runs whose configs differ in {values}")
+    return lines
 
 
 def _ranks(means: dict[str, float]) -> dict[str, int]:
@@ -244,42 +280,53 @@ def moving_average(values: list[float], window: int) -> np.ndarray:
     return np.convolve(x, kernel, mode="valid")
 
 
-def learning_curves(runs: list[Run], window: int, out: Path) -> None:
+CURVE_LEGEND = "line: mean over seeds; band: ± 1 std across seeds"
+
+
+def learning_curves(runs: list[Run], window: int, out: Path) -> list[tuple[tuple[str, str], str, int]]:
+    """Draw the curves; returns ``(setting, legend label, points)`` of each line drawn."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     groups = sorted({r.group for r in runs if r.rewards})
+    drawn: list[tuple[tuple[str, str], str, int]] = []
     if not groups:
-        return
+        return drawn
     cols = min(2, len(groups))
     rows = math.ceil(len(groups) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 4 * rows), squeeze=False)
     algos = _algos(runs)
     colors = {algo: plt.get_cmap("tab10")(i % 10) for i, algo in enumerate(algos)}  # one colour per algorithm in every panel
     for ax, group in zip(axes.flat, groups):
+        # runs shorter than the window are smoothed less, so that they still draw a curve
+        shortest = min(len(r.rewards) for r in runs if r.group == group and r.rewards)
+        w = min(window, max(1, shortest // 5))
         for algo in algos:
-            curves = [moving_average(r.rewards, window) for r in runs if r.group == group and r.algo == algo and r.rewards]
+            curves = [moving_average(r.rewards, w) for r in runs if r.group == group and r.algo == algo and r.rewards]
             if not curves:
                 continue
             length = min(len(c) for c in curves)
             stack = np.stack([c[:length] for c in curves])
             mean, std = stack.mean(0), stack.std(0)
-            x = np.arange(length) + min(window, length)
-            ax.plot(x, mean, label=f"{algo} ({len(curves)})", color=colors[algo])
+            x = np.arange(length) + w
+            label = f"{algo} ({len(curves)} seed{'s' if len(curves) > 1 else ''})"
+            ax.plot(x, mean, label=label, color=colors[algo], marker="o" if length == 1 else None)
+            drawn.append((group, label, length))
             ax.fill_between(x, mean - std, mean + std, alpha=0.2, color=colors[algo])
         ax.set_title(f"{group[0].upper()} with r_{group[1]}")
         ax.set_xlabel("training episode")
-        ax.set_ylabel(f"episode reward ({window}-episode mean)")
+        ax.set_ylabel(f"episode reward ({w}-episode mean)" + (f", window cut from {window}" if w < window else ""))
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, title=CURVE_LEGEND, title_fontsize=7)
     for ax in list(axes.flat)[len(groups):]:
         ax.set_visible(False)
     fig.tight_layout()
     fig.savefig(out / "learning_curves.png", dpi=120)
     fig.savefig(out / "learning_curves.pdf")
     plt.close(fig)
+    return drawn
 
 
 def _reached(summaries: list[dict], level: str) -> str:
@@ -330,7 +377,7 @@ def report(root: Path, out: Path | None = None, last: int = 100, window: int = 1
     skipped: list[str] = []
     runs = find_runs(root, skipped)
     if not runs:
-        raise ValueError(f"no runs under {str(root)!r}: expected folders with config.yaml and tensorboard/ (written by code-train)")
+        raise ValueError(f"no runs under {str(root)!r}: expected folders with config.yaml and tensorboard/ or csv/ (written by code-train)")
     out = out or root / "report"
     out.mkdir(parents=True, exist_ok=True)
     empty = [r for r in runs if not r.rewards]
@@ -344,6 +391,9 @@ def report(root: Path, out: Path | None = None, last: int = 100, window: int = 1
         notes.append("without any logged episode (left out): " + ", ".join(str(r.path.relative_to(root)) for r in empty))
     if skipped:
         notes.append("unreadable (left out): " + "; ".join(skipped))
+    for line in pooled_config_differences(used):
+        print(f"code-report: warning: {line}", file=sys.stderr)
+        notes.append(f"warning: {line}")
     text = "## Table 1\n\n" + table1(used, last, out)
     beside = paper_comparison(used, last, out)
     if beside:

@@ -85,3 +85,42 @@ def test_report_of_a_plain_file_says_it_is_not_a_directory(tmp_path, capsys):
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "is not a directory" in err[0]
+
+
+def test_short_runs_still_draw_curves_with_a_legend_that_says_what_they_show(sweep, tmp_path):
+    from code_torchrl.report import CURVE_LEGEND, find_runs, learning_curves
+
+    runs = [r for r in find_runs(sweep) if r.rewards]
+    assert max(len(r.rewards) for r in runs) < 100  # all shorter than the window
+    drawn = learning_curves(runs, window=100, out=tmp_path)
+    assert len(drawn) == 1 and drawn[0][:2] == (("2u1o", "ave"), "code[dpg] (3 seeds)")
+    assert drawn[0][2] >= min(len(r.rewards) for r in runs) * 4 // 5  # a curve, not the single point of before
+    assert "mean over seeds" in CURVE_LEGEND and "± 1 std across seeds" in CURVE_LEGEND
+
+
+def test_one_seed_shows_its_value_and_pooled_configs_are_named(sweep, tmp_path, capsys):
+    import shutil
+
+    import yaml
+
+    root = tmp_path / "runs"
+    shutil.copytree(sweep / "2u1o-ave/code/seed1", root / "alone")  # seed0 is rerun by another test
+    report(root, tmp_path / "one", last=100, window=4)
+    cell = (tmp_path / "one" / "table1.md").read_text().splitlines()[2].split(" | ")[1]
+    assert "±" not in cell and cell.endswith("(n=1) |")
+    shutil.copytree(sweep / "2u1o-ave/code/seed2", root / "other_lr")
+    cfg = yaml.safe_load((root / "other_lr" / "config.yaml").read_text())
+    cfg["algo"]["actor_lr"] = 0.001
+    (root / "other_lr" / "config.yaml").write_text(yaml.safe_dump(cfg))
+    capsys.readouterr()
+    text = report(root, tmp_path / "two", last=100, window=4)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["code-report: warning: 2U1O r_ave code[dpg] pools 2 runs whose configs differ in algo.actor_lr (0.0005 | 0.001)"]
+    assert "pools 2 runs whose configs differ in algo.actor_lr" in text
+
+
+def test_csv_logged_runs_are_reported_too(tmp_path):
+    run = tmp_path / "runs" / "csv0"
+    summary = train(make_cfg(run, "logger=csv", "train.episodes=16", "train.eval_every=16"))
+    text = report(tmp_path / "runs", tmp_path / "out", last=100, window=4)
+    assert "(n=1)" in text and f"{summary['train_last100_reward_mean']:.2f}" in text
