@@ -14,7 +14,7 @@ SHELL := /bin/bash
 VENV    ?= .venv
 PY      := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
-EXTRAS  ?= dev,bench,vmas,launchers,deploy,orca
+EXTRAS  ?= dev,bench,vmas,launchers,deploy,orca,stats
 # Interpreter used to create the venv: python3.11 if present, else python3.
 PYTHON  ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
 

@@ -5,7 +5,9 @@ or TorchRL CSV scalars, as ``code-train`` writes them with ``logger=tensorboard|
 scenario × reward × algorithm and aggregates over seeds:
 
 * ``table1.md`` / ``table1.csv``: mean ± std across seeds of each run's mean training
-  reward over its last 100 episodes (and the paper's within-run std, pooled);
+  reward over its last 100 episodes (and the paper's within-run std, pooled), and beside it
+  the interquartile mean with its 95 % stratified-bootstrap CI across seeds (``rliable``,
+  the ``stats`` extra; left out without it);
 * ``learning_curves.png`` / ``.pdf``: one panel per scenario × reward, per algorithm the
   seed-mean of a 100-episode moving average with a ±1 std band across seeds;
 * ``table1_vs_paper.md``: our Table 1 beside the paper's (its values and ranks) for the
@@ -204,6 +206,43 @@ def pooled_config_differences(runs: list[Run]) -> list[str]:
     return lines
 
 
+STATS_MISSING = ("IQM and bootstrap CIs left out: they need rliable, "
+                 "pip install -c constraints.txt -e '.[stats]'")
+
+
+def has_rliable() -> bool:
+    """Whether rliable imports (the ``stats`` extra; it also fails to import beside pandas 3)."""
+    try:
+        import rliable.library  # noqa: F401
+    except (ImportError, TypeError):
+        return False
+    return True
+
+
+def iqm_ci(values: list[float], reps: int = 2000, seed: int = 0) -> tuple[float, float, float] | None:
+    """Interquartile mean across seeds and its 95 % stratified-bootstrap CI (rliable, ``reps``
+    resamples from a fixed seed, so the report is reproducible); ``None`` without rliable."""
+    if not has_rliable():
+        return None
+    import warnings
+
+    from rliable import library, metrics
+
+    scores = {"cell": np.asarray(values, dtype=float).reshape(-1, 1)}  # runs x tasks, one task per cell
+    with warnings.catch_warnings():  # arch deprecates the RandomState that rliable passes on
+        warnings.simplefilter("ignore", FutureWarning)
+        point, interval = library.get_interval_estimates(
+            scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=np.random.RandomState(seed))
+    return float(point["cell"][0]), float(interval["cell"][0, 0]), float(interval["cell"][1, 0])
+
+
+def _fmt_stats(values: list[float]) -> str:
+    """``mean ± std`` and, with rliable and two or more seeds, ``IQM [95 % CI]``, in one cell."""
+    text = _fmt(values)
+    stats = iqm_ci(values) if len(values) > 1 else None
+    return text if stats is None else f"{text}<br>IQM {stats[0]:.2f} [{stats[1]:.2f}, {stats[2]:.2f}]"
+
+
 def _ranks(means: dict[str, float]) -> dict[str, int]:
     order = sorted(means, key=means.get, reverse=True)
     return {algo: order.index(algo) + 1 for algo in means}
@@ -220,13 +259,17 @@ def table1(runs: list[Run], last: int, out: Path) -> str:
             chosen = cells.get((group, algo), [])
             per_seed = [statistics.fmean(r.rewards[-last:]) for r in chosen]
             pooled = [v for r in chosen for v in r.rewards[-last:]]
-            row.append(f"{_fmt(per_seed)} (n={len(per_seed)})" if per_seed else "—")
+            row.append(f"{_fmt_stats(per_seed)} (n={len(per_seed)})" if per_seed else "—")
+            stats = iqm_ci(per_seed) if len(per_seed) > 1 else None
             rows_csv.append({
                 "scenario": group[0], "reward": group[1], "algo": algo, "seeds": len(per_seed),
                 "mean": statistics.fmean(per_seed) if per_seed else math.nan,
                 "std_across_seeds": statistics.stdev(per_seed) if len(per_seed) > 1 else math.nan,
                 "std_pooled_episodes": statistics.pstdev(pooled) if pooled else math.nan,
                 "episodes_per_seed": ",".join(str(len(r.rewards)) for r in chosen),
+                "iqm": stats[0] if stats else math.nan,
+                "iqm_ci95_low": stats[1] if stats else math.nan,
+                "iqm_ci95_high": stats[2] if stats else math.nan,
             })
         rows.append((_setting(group), row))
     text = _matrix("scenario", algos, rows)
@@ -345,7 +388,7 @@ def evaluation(finished: list[Run], out: Path) -> str:
             if summaries:
                 chosen = [s["eval"] for s in summaries]
                 lines.append(
-                    f"| {_setting(group)} | {algo} | {len(chosen)} | {_fmt([c['success_rate'] for c in chosen])} | "
+                    f"| {_setting(group)} | {algo} | {len(chosen)} | {_fmt_stats([c['success_rate'] for c in chosen])} | "
                     f"{_fmt([c['collision_rate'] for c in chosen])} | {_fmt([c['episode_reward'] for c in chosen])} | "
                     f"{_fmt([s.get('eval_last', s['eval'])['success_rate'] for s in summaries])} | "
                     f"{_fmt([s['wall_time_s'] for s in summaries])} | {_reached(summaries, '0.90')} | {_reached(summaries, '0.95')} |"
@@ -361,7 +404,7 @@ def test_metric_tables(finished: list[Run]) -> str:
     groups = sorted({r.group for r in finished})
     return "\n".join(
         _matrix(title, algos, [
-            (_setting(group), [_fmt([r.summary["eval"][key] for r in finished if r.group == group and r.algo == algo])
+            (_setting(group), [_fmt_stats([r.summary["eval"][key] for r in finished if r.group == group and r.algo == algo])
                                for algo in algos])
             for group in groups
         ])
@@ -391,6 +434,10 @@ def report(root: Path, out: Path | None = None, last: int = 100, window: int = 1
         notes.append("without any logged episode (left out): " + ", ".join(str(r.path.relative_to(root)) for r in empty))
     if skipped:
         notes.append("unreadable (left out): " + "; ".join(skipped))
+    if not has_rliable():
+        notes.append(STATS_MISSING)
+    else:
+        notes.append("IQM [95 % CI]: interquartile mean across seeds, stratified bootstrap (rliable, 2000 resamples)")
     for line in pooled_config_differences(used):
         print(f"code-report: warning: {line}", file=sys.stderr)
         notes.append(f"warning: {line}")

@@ -124,3 +124,25 @@ def test_csv_logged_runs_are_reported_too(tmp_path):
     summary = train(make_cfg(run, "logger=csv", "train.episodes=16", "train.eval_every=16"))
     text = report(tmp_path / "runs", tmp_path / "out", last=100, window=4)
     assert "(n=1)" in text and f"{summary['train_last100_reward_mean']:.2f}" in text
+
+
+def test_table1_and_success_tables_give_iqm_with_bootstrap_ci(sweep, tmp_path):
+    pytest.importorskip("rliable.library", reason="IQM and its CI need the stats extra (rliable)")
+    import numpy as np
+    from rliable import library, metrics
+
+    from code_torchrl.report import iqm_ci
+
+    values = [1.0, 2.0, 3.0, 10.0]
+    iqm, low, high = iqm_ci(values)
+    assert iqm == pytest.approx(2.5) and low <= iqm <= high and iqm_ci(values) == (iqm, low, high)  # fixed seed
+    with pytest.warns(FutureWarning):  # arch deprecates rliable's RandomState; iqm_ci silences it
+        _, ci = library.get_interval_estimates({"x": np.array(values).reshape(-1, 1)},
+                                               lambda x: np.array([metrics.aggregate_iqm(x)]),
+                                               reps=2000, random_state=np.random.RandomState(0))
+    assert (low, high) == (float(ci["x"][0, 0]), float(ci["x"][1, 0]))
+    text = report(sweep, tmp_path, last=100, window=4)
+    assert "<br>IQM " in text.split("## Beside")[0]  # Table 1
+    assert "<br>IQM " in (tmp_path / "test_metrics.md").read_text()
+    row = next(csv.DictReader(open(tmp_path / "table1.csv")))
+    assert float(row["iqm_ci95_low"]) <= float(row["iqm"]) <= float(row["iqm_ci95_high"])
