@@ -1,12 +1,13 @@
 """Trajectory figures like the paper's Fig. 6: one seeded scenario, policies side by side.
 
-    python -m code_torchrl.figures                                   # E2Coop vs straight flight, 3U2O
-    python -m code_torchrl.figures policies=[e2coop,runs/3u2o-ave/code/seed0/checkpoint.pt] times=[5,10,15] seed=3
+    code-figure                                   # E2Coop vs straight flight, 3U2O (or: python -m code_torchrl.figures)
+    code-figure policies=[e2coop,runs/3u2o-ave/code/seed0/checkpoint.pt] times=[5,10,15] seed=3
 
 Writes ``trajectories.png`` (one row per policy, one column per chosen time: the scene at
 that time with the trajectories flown so far dashed) and ``trajectories.gif`` (every
-step, policies side by side) to ``out_dir``. The renderer is a small matplotlib one that
-reads the positions the environment records with ``record_trajectories=True``.
+step, policies side by side) to ``out_dir``. Axes are in metres; one legend below the
+panels names the UAVs, obstacles, targets and planned paths. The renderer is a small
+matplotlib one that reads the positions the environment records with ``record_trajectories=True``.
 """
 from __future__ import annotations
 
@@ -86,6 +87,26 @@ def view_box(episodes: list[Episode], margin: float = 25.0) -> tuple[float, floa
     return x0, min(x0 + side, W), y0, min(y0 + side, L)
 
 
+def legend_handles(n_uavs: int) -> list:
+    """Proxy artists for one figure legend: each UAV's colour, obstacles, targets, planned paths, safety discs."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    uavs = [Line2D([], [], color=UAV_COLOURS[i % len(UAV_COLOURS)], ls="--", marker="o", ms=3, label=f"UAV {i + 1} (flown)")
+            for i in range(n_uavs)]
+    return uavs + [
+        Line2D([], [], color="#1f77b4", ls="--", marker="o", ms=3, label="obstacle (moved)"),
+        Line2D([], [], color="0.55", ls="", marker="s", ms=5, label="target"),
+        Line2D([], [], color="0.6", ls=":", label="planned path"),
+        Patch(color="0.5", alpha=0.3, label="safety disc (d_v2v / 2, d_obs)"),
+    ]
+
+
+def _legend_below(fig, n_uavs: int) -> None:
+    handles = legend_handles(n_uavs)
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 4), fontsize=7, frameon=False)
+
+
 def draw_scene(ax, ep: Episode, step: int, box: tuple[float, float, float, float] | None = None) -> None:
     """The scene of ``ep`` at ``step`` on a matplotlib axis: paths, trajectories so far, objects."""
     from matplotlib.patches import Circle
@@ -97,6 +118,8 @@ def draw_scene(ax, ep: Episode, step: int, box: tuple[float, float, float, float
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
     ax.tick_params(labelsize=7)
+    ax.set_xlabel("x (m)", fontsize=7)
+    ax.set_ylabel("y (m)", fontsize=7)
     for i in range(ep.uav_pos.shape[1]):
         colour = UAV_COLOURS[i % len(UAV_COLOURS)]
         path = np.vstack([ep.start[i], ep.waypoints[i]])
@@ -131,7 +154,8 @@ def save_figure(episodes: list[Episode], times: list[float], path: str | Path, z
     for r, ep in enumerate(episodes):
         for c, t in enumerate(times):
             draw_scene(axes[r][c], ep, round(t / ep.dt), box)
-    fig.tight_layout()
+    _legend_below(fig, episodes[0].uav_pos.shape[1])
+    fig.tight_layout(rect=(0, 0.7 / (3.2 * rows), 1, 1))  # room for the legend below the panels
     path = Path(path)
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -148,13 +172,14 @@ def save_gif(episodes: list[Episode], path: str | Path, fps: int = 4, zoom: bool
 
     steps = max(len(ep.uav_pos) for ep in episodes)
     box = view_box(episodes) if zoom else None
-    fig, axes = plt.subplots(1, len(episodes), figsize=(3.6 * len(episodes), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(episodes), figsize=(3.6 * len(episodes), 4.0), squeeze=False)
+    _legend_below(fig, episodes[0].uav_pos.shape[1])
     frames = []
     for s in range(steps):
         for ax, ep in zip(axes[0], episodes):
             ax.clear()
             draw_scene(ax, ep, s, box)
-        fig.tight_layout()
+        fig.tight_layout(rect=(0, 0.12, 1, 1))
         fig.canvas.draw()
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     plt.close(fig)

@@ -1,5 +1,5 @@
 # Trajectory figure (paper Fig. 6): one seeded scenario, policies side by side.
-# Run: python -m code_torchrl.figures. Schema: code_torchrl/evaluate.py (FigureConfig).
+# Run: code-figure (or python -m code_torchrl.figures). Schema: code_torchrl/evaluate.py (FigureConfig).
 defaults:
   - figure_schema
   - env: 3u2o
@@ -25,7 +25,7 @@ hydra:
   job:
     chdir: false
   help:
-    app_name: python -m code_torchrl.figures
+    app_name: code-figure
     template: |
       ${hydra.help.header}
       == Configuration groups ==

@@ -141,3 +141,31 @@ def test_help_lists_only_the_groups_code_eval_uses(tmp_path):
                           cwd=tmp_path, env=env)
     assert proc.returncode == 0 and "env: 2u1o, 3u2o, 5u3o, 8u4o" in proc.stdout
     assert "algo:" not in proc.stdout and "experiment:" not in proc.stdout
+
+
+def test_trajectory_figure_has_units_a_legend_and_its_own_command_name(tmp_path):
+    import tomllib
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from code_torchrl.figures import draw_scene, legend_handles, record_episode
+    from code_torchrl.planners import make_planner
+
+    cfg = eval_cfg(tmp_path, "policies=[straight]", "env=3u2o", "env.max_steps=4", config="figure")
+    episode = record_episode(cfg, make_planner("straight"), 0, label="straight")
+    fig, ax = plt.subplots()
+    draw_scene(ax, episode, 2)
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("x (m)", "y (m)")
+    plt.close(fig)
+    labels = [h.get_label() for h in legend_handles(3)]
+    assert labels[:3] == ["UAV 1 (flown)", "UAV 2 (flown)", "UAV 3 (flown)"]
+    assert {"obstacle (moved)", "target", "planned path"} <= set(labels)
+    scripts = tomllib.loads(Path(__file__).resolve().parents[1].joinpath("pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts["code-figure"] == "code_torchrl.figures:main"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    bad = subprocess.run([sys.executable, "-m", "code_torchrl.figures", "policies=[nope]", f"out_dir={tmp_path}"],
+                         capture_output=True, text=True, cwd=tmp_path, env=env)
+    assert bad.returncode == 2 and bad.stderr.startswith("code-figure: error: ") and bad.stderr.count("\n") == 1
