@@ -56,6 +56,7 @@ class AgentQLoss(EpisodeLoss):
     """
 
     out_keys = ["loss_actor", "loss_value", "q_tot", "q_agent", "td_error"]
+    critic_signature = "critic(observation [*, n, D], action [*, n]) -> [*, n]"
     #: per-agent critics see no global state
     uses_state = False
 

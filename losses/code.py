@@ -124,6 +124,7 @@ class CoDeLoss(EpisodeLoss):
     target_value_network_params: TensorDictParams
 
     out_keys = ["loss_actor", "loss_value", "q_tot", "baseline", "advantage_mean", "advantage_std", "td_error"]
+    critic_signature = "critic(state, joint_obs, joint_action, action_mask) -> [*, 1]"
 
     def __init__(
         self,
@@ -171,6 +172,7 @@ class CoDeLoss(EpisodeLoss):
         self.uses_state = bool(use_state)
         self.action_sampler = action_sampler or uniform_action_sampler(action_low, action_high)
 
+        self.check_critic(critic)
         self.convert_to_functional(actor, "actor_network", create_target_params=False)
         policy_params = list(actor.parameters()) if separate_losses else None
         self.convert_to_functional(

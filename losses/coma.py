@@ -105,6 +105,9 @@ class ComaLoss(EpisodeLoss):
         self.uses_state = bool(use_state)
         self._init_actor_critic(actor, critic, separate_losses)
 
+    #: TD(lambda) targets and the on-policy update need whole episodes
+    accepts_transitions = False
+
     def _extra_in_keys(self):
         k = self.tensor_keys
         return [k.action_index, k.epsilon]

@@ -377,7 +377,11 @@ class EpisodeLoss(LossModule):
             done: read under ``"next"``; only informative (``mask`` and ``terminated`` decide).
             terminated: read under ``"next"``, ``[E, T, 1]``; stops bootstrapping.
             mask: valid steps ``[E, T]``; if absent every step is valid.
-            is_init: ``[E, T, 1]`` first step of an episode; passed to the actor.
+            is_init: ``[E, T, 1]`` first step of an episode; only checked (one episode per row).
+
+        ``mask`` and ``is_init`` are optional: ``set_keys(mask=None, is_init=None)`` declares
+        data without them (they then leave :attr:`in_keys`); for the other keys ``None``
+        restores the default, as in TorchRL.
         """
 
         observation: NestedKey = ("agents", "observation")
@@ -403,28 +407,45 @@ class EpisodeLoss(LossModule):
     target_value_network_params: TensorDictParams
     #: whether this loss reads ``state`` / ``("next", state)``
     uses_state: bool = True
+    #: whether a flat ``[B]`` batch is taken as ``B`` one-step episodes (not for TD(lambda) over episodes)
+    accepts_transitions: bool = True
 
     def __init__(self):
         super().__init__()
         self._in_keys = None
 
     # ------------------------------------------------------------------ keys
+    OPTIONAL_KEYS = ("mask", "is_init")
+
+    def set_keys(self, **kwargs) -> None:
+        """TorchRL's ``set_keys``; ``None`` for an optional key (``mask``, ``is_init``) means "not in the data"."""
+        absent = [name for name in self.OPTIONAL_KEYS if name in kwargs and kwargs[name] is None]
+        super().set_keys(**{name: key for name, key in kwargs.items() if name not in absent})
+        for name in absent:
+            setattr(self.tensor_keys, name, None)
+        self._in_keys = None
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._in_keys = None
 
     @property
     def in_keys(self):
+        """The keys this loss reads, so ``td.select(*loss.in_keys)`` keeps everything it needs.
+
+        ``done`` is never read (``terminated`` and ``mask`` decide). The optional ``mask``
+        and ``is_init`` are listed unless set to ``None`` (``loss.set_keys(mask=None)`` for
+        data without padding, e.g. flat ``[B]`` transitions: every step is then valid).
+        """
         if self._in_keys is None:
             k = self.tensor_keys
             keys = [k.observation, k.action, k.mask, k.is_init,
                     ("next", *self._tuple(k.observation)),
                     ("next", *self._tuple(k.reward)),
-                    ("next", *self._tuple(k.terminated)),
-                    ("next", *self._tuple(k.done))]
+                    ("next", *self._tuple(k.terminated))]
             if self.uses_state:
                 keys += [k.state, ("next", *self._tuple(k.state))]
             keys += list(self._extra_in_keys())
-            self._in_keys = [unravel_key(key) for key in keys]
+            self._in_keys = [unravel_key(key) for key in keys if key is not None]
         return self._in_keys
 
     @in_keys.setter
@@ -447,8 +468,10 @@ class EpisodeLoss(LossModule):
         """
         if value_type not in (None, ValueEstimators.TD0):
             raise NotImplementedError(
-                f"value_type={value_type!r} is not supported by {type(self).__name__}; "
-                "only ValueEstimators.TD0 (built in) is available"
+                f"value_type={value_type!r} is not supported by {type(self).__name__}; allowed: ValueEstimators.TD0 "
+                "(built in). Why: the TD target needs the next joint action of the recurrent actor rolled out over "
+                "the padded episode and a critic of the joint action, which TorchRL's value estimators (a value "
+                "network on per-step inputs) cannot provide; ComaLoss builds TD(lambda) targets itself (td_lambda=)"
             )
         unknown = set(hyperparams) - {"gamma", "device"}
         if unknown:
@@ -465,23 +488,37 @@ class EpisodeLoss(LossModule):
         return _zero_padding(tensordict.get(key), mask)
 
     def episode_mask(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The valid-step mask ``[E, T]`` (all true if the batch has none)."""
+        """The valid-step mask ``[E, T]`` (all true if the batch has none or the mask key is ``None``)."""
         E, T = tensordict.batch_size
-        mask = tensordict.get(self.tensor_keys.mask, None)
+        mask = None if self.tensor_keys.mask is None else tensordict.get(self.tensor_keys.mask, None)
         if mask is None:
             return torch.ones(E, T, dtype=torch.bool, device=tensordict.device)
         return mask.to(torch.bool).reshape(E, T)
 
     def episode_batch(self, tensordict: TensorDictBase) -> EpisodeBatch:
-        """Extracts the tensors of a ``[E, T]`` episode batch, padding set to zero."""
+        """Extracts the tensors of a ``[E, T]`` episode batch, padding set to zero.
+
+        A flat ``[B]`` batch of transitions (what a plain ``ReplayBuffer.sample()`` gives)
+        is taken as ``B`` one-step episodes ``[B, 1]``: exact for feed-forward actors; a
+        recurrent actor then starts each transition from its initial state.
+
+        ``("next", terminated)`` may be ``[E, T, 1]`` (the team's) or per agent
+        ``[E, T, n, 1]`` (TorchRL's multi-agent layout): a step is terminal when every agent
+        is terminated. The reward may be per agent ``[E, T, n, 1]``: these losses learn one
+        team value, so per-agent rewards are averaged into the team reward (the swarm and
+        VMAS's shared-reward scenarios give every agent the same value).
+        """
+        if tensordict.batch_dims == 1 and self.accepts_transitions:
+            tensordict = tensordict.unsqueeze(1)
         if tensordict.batch_dims != 2:
+            allowed = "[E, T] or flat transitions [B]" if self.accepts_transitions else "[E, T] of whole episodes"
             raise ValueError(
-                f"{type(self).__name__} expects an episode batch [E, T]; got batch_size {tuple(tensordict.batch_size)}"
+                f"{type(self).__name__} expects an episode batch {allowed}; got batch_size {tuple(tensordict.batch_size)}"
             )
         k = self.tensor_keys
         E, T = tensordict.batch_size
         mask = self.episode_mask(tensordict)
-        is_init = tensordict.get(k.is_init, None)
+        is_init = None if k.is_init is None else tensordict.get(k.is_init, None)
         if is_init is not None:
             later = is_init.to(torch.bool).reshape(E, T, -1)[:, 1:].any(-1) & mask[:, 1:]
             if bool(later.any()):
@@ -500,7 +537,7 @@ class EpisodeLoss(LossModule):
             raise ValueError(f"'{k.action}' of shape {tuple(action.shape)} is not [E, T, n] or [E, T, n, d]")
         reward = get(k.reward, nxt=True)
         reward = reward.reshape(E, T, -1).mean(-1)  # team reward: identical for all agents
-        terminated = tensordict.get(("next", *self._tuple(k.terminated))).reshape(E, T) & mask
+        terminated = tensordict.get(("next", *self._tuple(k.terminated))).reshape(E, T, -1).all(-1) & mask
         state = next_state = None
         if self.uses_state:
             state, next_state = get(k.state), get(k.state, nxt=True)
@@ -571,7 +608,8 @@ class EpisodeLoss(LossModule):
         is_init = torch.zeros(E, T1, 1, dtype=torch.bool, device=obs.device)
         is_init[:, 0] = True
         k = self.tensor_keys
-        td = TensorDict({k.observation: obs, k.is_init: is_init}, batch_size=[E, T1], device=obs.device)
+        init_key = k.is_init if k.is_init is not None else self.default_keys.is_init  # the actor still needs one
+        td = TensorDict({k.observation: obs, init_key: is_init}, batch_size=[E, T1], device=obs.device)
         with set_recurrent_mode(True), self.actor_network_params.to_module(
             self.actor_network, preserve_module_state=False
         ):
@@ -579,6 +617,26 @@ class EpisodeLoss(LossModule):
         return td.get(out_key)
 
     # ---------------------------------------------------------- actor + critic
+    #: how the loss calls its critic (named in the error for a critic it cannot call)
+    critic_signature: str = "the tensor signature in the loss's docstring"
+
+    def check_critic(self, critic: nn.Module) -> None:
+        """One-line ``TypeError`` for a ``TensorDictModule`` critic.
+
+        The critic is called with tensors, not a tensordict: counterfactual and
+        coalition joint actions are built in the loss as tensors with extra leading
+        dimensions (``[*, n, J, K, ...]``) that no tensordict of the data holds.
+        """
+        from tensordict.nn import TensorDictModuleBase
+
+        if isinstance(critic, TensorDictModuleBase):
+            inner = getattr(critic, "module", None)
+            hint = f" (its inner module, {type(inner).__name__}, may be passed if it has that signature)" if inner is not None else ""
+            raise TypeError(
+                f"{type(self).__name__}: the critic is a TensorDictModule ({type(critic).__name__}); allowed: an "
+                f"nn.Module called with tensors, {self.critic_signature}, e.g. code_torchrl.models.CentralCritic{hint}"
+            )
+
     def _init_actor_critic(self, actor: nn.Module, critic: nn.Module, separate_losses: bool = False) -> None:
         """Registers ``actor_network`` (no target) and ``value_network`` with target parameters.
 
@@ -586,6 +644,7 @@ class EpisodeLoss(LossModule):
         critic. With ``separate_losses`` parameters shared by both are trained by the
         actor loss only.
         """
+        self.check_critic(critic)
         self.convert_to_functional(actor, "actor_network", create_target_params=False)
         policy_params = list(actor.parameters()) if separate_losses else None
         self.convert_to_functional(critic, "value_network", create_target_params=True, compare_against=policy_params)

@@ -1,0 +1,83 @@
+"""The losses in a TorchRL loop of someone else's: per-agent dones, flat transition batches,
+``in_keys`` that ``select`` can use, critics of the wrong kind and value estimators said plainly."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.objectives import ValueEstimators
+
+from code_torchrl.losses import CoDeLoss, VDNLoss
+from code_torchrl.models import AgentCritic, GRUActor
+from test_loss_code import OBS, V, make_batch, make_loss
+
+pytestmark = pytest.mark.usefixtures("seeded_quiet_losses")
+
+
+def test_per_agent_terminated_gives_the_same_loss_as_the_team_one():
+    loss, _, _ = make_loss(n=3, actor_update="dpg")
+    td = make_batch(n=3)
+    per_agent = td.clone()
+    per_agent["next", "agents", "terminated"] = td["next", "terminated"].unsqueeze(-2).expand(*td.batch_size, 3, 1).clone()
+    del per_agent["next", "terminated"]
+    loss.set_keys(terminated=("agents", "terminated"))
+    torch.manual_seed(0)
+    out = loss(per_agent)
+    loss.set_keys(terminated="terminated")
+    torch.manual_seed(0)
+    ref = loss(td)
+    for key in ("loss_value", "loss_actor", "td_error"):
+        torch.testing.assert_close(out[key], ref[key])
+
+
+def test_flat_transitions_are_one_step_episodes():
+    loss, _, _ = make_loss(n=3, actor_update="dpg")
+    td = make_batch(n=3)
+    flat = td[td["collector", "mask"]]  # [B] valid transitions, as a plain replay buffer samples them
+    assert flat.batch_dims == 1
+    torch.manual_seed(0)
+    out = loss(flat)
+    torch.manual_seed(0)
+    ref = loss(flat.unsqueeze(1))
+    for key in ("loss_value", "loss_actor"):
+        assert torch.isfinite(out[key]) and torch.equal(out[key], ref[key])
+
+
+def test_coma_refuses_flat_transitions_in_one_line():
+    from test_loss_comparisons import coma_batch, make
+
+    loss, _, _ = make("coma")
+    with pytest.raises(ValueError, match=r"expects an episode batch \[E, T\] of whole episodes; got batch_size \(5,\)"):
+        loss(coma_batch()[0, :5])
+
+
+def test_in_keys_select_what_the_loss_needs():
+    loss, _, _ = make_loss(n=3, actor_update="dpg")
+    assert ("next", "done") not in loss.in_keys  # never read
+    td = make_batch(n=3)
+    flat = td[td["collector", "mask"]].exclude(("collector", "mask"), "is_init")
+    with pytest.raises(KeyError):
+        flat.select(*loss.in_keys)  # the default keys include the padding mask
+    loss.set_keys(mask=None, is_init=None)  # data without padding or episode starts
+    assert ("collector", "mask") not in loss.in_keys and "is_init" not in loss.in_keys
+    out = loss(flat.select(*loss.in_keys))
+    assert torch.isfinite(out["loss_value"])
+    loss.set_keys(reward=None)  # for the other keys None restores the default, as in TorchRL
+    assert loss.tensor_keys.reward == ("agents", "reward") and loss.tensor_keys.mask is None
+
+
+def test_tensordict_module_critic_is_refused_in_one_line_naming_the_signature():
+    actor = GRUActor(OBS, 3)
+    critic = TensorDictModule(torch.nn.Linear(4, 1), in_keys=["x"], out_keys=["q"])
+    with pytest.raises(TypeError, match=r"critic is a TensorDictModule .*critic\(state, joint_obs, joint_action, action_mask\)"):
+        CoDeLoss(actor, critic, n_agents=3)
+    with pytest.raises(TypeError, match=r"critic\(observation \[\*, n, D\], action \[\*, n\]\)"):
+        VDNLoss(actor, critic, n_agents=3)
+    VDNLoss(actor, AgentCritic(3, V * 8), n_agents=3)  # an nn.Module critic is fine
+
+
+def test_td_lambda_estimator_says_why_not():
+    loss, _, _ = make_loss(n=3)
+    with pytest.raises(NotImplementedError, match="allowed: ValueEstimators.TD0 .* Why: the TD target needs the next joint action"):
+        loss.make_value_estimator(ValueEstimators.TDLambda)
