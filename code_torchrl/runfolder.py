@@ -83,6 +83,23 @@ class RunFolder:
         """
         if cfg.train.overwrite:
             return None  # the folder's content is moved aside by commit()
+        done = self.finished(cfg)
+        if allow_finished and done is not None:
+            return done
+        if self.checkpoint is not None and not cfg.train.resume:
+            raise ConfigError(
+                f"run folder {str(self.path)!r} already holds a checkpoint; pass train.resume=true to continue it "
+                "or train.overwrite=true to start again (the earlier run is moved to a previous-* subfolder)"
+            )
+        return None
+
+    def finished(self, cfg: DictConfig) -> dict[str, Any] | None:
+        """The summary if the folder's run finished at least ``train.episodes`` with this config.
+
+        Raises :class:`ConfigError` naming the keys that differ when the folder holds another config.
+        """
+        if cfg.train.overwrite:
+            return None
         if self.saved_config is not None:
             diff = config_diff(self.saved_config, cfg)
             if diff:
@@ -90,14 +107,8 @@ class RunFolder:
                     f"run folder {str(self.path)!r} holds a run with another config ({'; '.join(diff)}); "
                     "pick another run_dir / hydra.run.dir, or pass train.overwrite=true to move that run aside"
                 )
-        episodes = int(self.summary.get("episodes", 0)) if self.summary else 0
-        if allow_finished and self.summary is not None and episodes >= cfg.train.episodes:
+        if self.summary is not None and int(self.summary.get("episodes", 0)) >= cfg.train.episodes:
             return self.summary
-        if self.checkpoint is not None and not cfg.train.resume:
-            raise ConfigError(
-                f"run folder {str(self.path)!r} already holds a checkpoint; pass train.resume=true to continue it "
-                "or train.overwrite=true to start again (the earlier run is moved to a previous-* subfolder)"
-            )
         return None
 
     # ------------------------------------------------------------------ writes

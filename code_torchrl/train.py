@@ -369,7 +369,6 @@ class Trainer:
         save_json(self.run_dir / SUMMARY, summary)
         return summary
 
-
     def _log_final_hparams(self, summary: dict[str, Any]) -> None:
         """The settings with the final test metrics, one HParams session per finished budget
         (``tensorboard/hparams-<episodes>``); the CSV logger got the settings at the start."""
@@ -403,8 +402,7 @@ def finished_summary(cfg: DictConfig) -> dict[str, Any] | None:
     Rerunning a sweep then skips finished runs instead of failing on their checkpoints;
     a folder holding another config raises :class:`ConfigError` naming the keys that differ.
     """
-    folder = RunFolder(cfg.run_dir)
-    return folder.check(cfg) if folder.summary is not None else None
+    return RunFolder(cfg.run_dir).finished(cfg)
 
 
 def prepare(cfg: DictConfig) -> Trainer | dict[str, Any]:
@@ -446,8 +444,9 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         f"test success {ev.get('success_rate', float('nan')):.2%}, collisions {ev.get('collision_rate', float('nan')):.2%} "
         f"(actor chosen on validation seeds at episode {summary['eval_best_episode']}; last actor: "
         f"{summary['eval_last'].get('success_rate', float('nan')):.2%} success)\n"
-        f"  TensorBoard: tensorboard --logdir {summary['tensorboard']}\n"
-        f"  checkpoint:  {summary['checkpoint']}\n"
+        + (f"  TensorBoard: tensorboard --logdir {summary['tensorboard']}\n" if cfg.logger == "tensorboard"
+           else f"  CSV logs:    {summary['logs']}/scalars\n")
+        + f"  checkpoint:  {summary['checkpoint']}\n"
         f"  summary:     {Path(trainer.run_dir) / SUMMARY}"
     )
     return summary
