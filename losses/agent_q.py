@@ -50,6 +50,10 @@ class AgentQLoss(EpisodeLoss):
     Keyword Args:
         n_agents, gamma, action_penalty, value_loss (``"l2"`` | ``"smooth_l1"``),
         separate_losses: as in :class:`~code_torchrl.losses.CoDeLoss`.
+        agent_rewards: with ``mixer=None`` (independent learners), regress each ``Q_i`` on
+            agent ``i``'s own reward ``r_{t,i}`` (data ``[E, T, n, 1]``) instead of the team
+            reward (the mean of the agents' rewards, the default). VDN's sum of ``Q_i``
+            regresses on the team reward, so it has no per-agent variant.
 
     Output keys: ``loss_actor``, ``loss_value`` and detached diagnostics ``q_tot`` (mean
     ``sum_i Q_i``), ``q_agent`` (mean ``Q_i``), ``td_error`` (mean ``|TD error|``).
@@ -71,9 +75,13 @@ class AgentQLoss(EpisodeLoss):
         action_penalty: float = 1e-3,
         value_loss: str = "l2",
         separate_losses: bool = False,
+        agent_rewards: bool = False,
     ):
         if mixer not in _MIXERS:
             raise ValueError(f"mixer={mixer!r} is invalid; allowed: 'vdn' or None")
+        if agent_rewards and mixer is not None:
+            raise ValueError(f"agent_rewards=True is invalid with mixer={mixer!r} (its sum of Q_i regresses on the team "
+                             "reward); allowed: mixer=None, independent learners")
         check_loss_args(n_agents=n_agents, gamma=gamma, action_penalty=action_penalty, value_loss=value_loss)
         super().__init__()
         self.n_agents = n_agents
@@ -81,6 +89,7 @@ class AgentQLoss(EpisodeLoss):
         self.gamma = float(gamma)
         self.action_penalty = float(action_penalty)
         self.value_loss_type = value_loss
+        self.agent_rewards = bool(agent_rewards)
         self._init_actor_critic(actor, critic, separate_losses)
 
     def agent_values(self, params, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -102,7 +111,13 @@ class AgentQLoss(EpisodeLoss):
             loss_actor = -q_pi.sum(-1).mean()
         else:
             pred = q
-            y = td_target(batch.reward.unsqueeze(-1), batch.terminated.unsqueeze(-1), q_next, self.gamma)
+            reward = batch.reward.unsqueeze(-1)
+            if self.agent_rewards:
+                if batch.agent_reward is None or batch.agent_reward.shape[-1] != self.n_agents:
+                    raise ValueError(f"agent_rewards=True needs one reward per agent [E, T, n={self.n_agents}, 1] under "
+                                     f"('next', {self.tensor_keys.reward!r}); the batch has one per step")
+                reward = batch.agent_reward
+            y = td_target(reward, batch.terminated.unsqueeze(-1), q_next, self.gamma)
             loss_actor = -q_pi.mean()
         if self.value_loss_type == "l2":
             err = (pred - y).pow(2)

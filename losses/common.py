@@ -279,7 +279,8 @@ class EpisodeBatch:
     ``observation``/``next_observation`` ``[E, T, n, *obs_shape]``; ``action`` ``[E, T, n]``
     (one scalar per agent) or ``[E, T, n, d]`` (``d > 1`` components per agent, see
     :attr:`vector_actions`); ``reward`` (team), ``terminated``, ``mask`` ``[E, T]``;
-    ``state``/``next_state`` ``[E, T, S]`` or ``None``.
+    ``state``/``next_state`` ``[E, T, S]`` or ``None``; ``agent_reward`` ``[E, T, n]`` when
+    the data has one reward per agent (``reward`` is then their mean), else ``None``.
     """
 
     observation: torch.Tensor
@@ -290,6 +291,7 @@ class EpisodeBatch:
     mask: torch.Tensor
     state: torch.Tensor | None
     next_state: torch.Tensor | None
+    agent_reward: torch.Tensor | None = None
 
     @property
     def n_agents(self) -> int:
@@ -332,6 +334,7 @@ class EpisodeBatch:
             mask=torch.ones(int(self.mask.sum()), dtype=torch.bool, device=self.mask.device),
             state=pick(self.state),
             next_state=pick(self.next_state),
+            agent_reward=pick(self.agent_reward),
         )
 
 
@@ -535,8 +538,9 @@ class EpisodeLoss(LossModule):
             action = action.squeeze(-1)
         elif action.ndim not in (3, 4):
             raise ValueError(f"'{k.action}' of shape {tuple(action.shape)} is not [E, T, n] or [E, T, n, d]")
-        reward = get(k.reward, nxt=True)
-        reward = reward.reshape(E, T, -1).mean(-1)  # team reward: identical for all agents
+        reward = get(k.reward, nxt=True).reshape(E, T, -1)
+        agent_reward = reward if reward.shape[-1] > 1 else None
+        reward = reward.mean(-1)  # team reward: identical for all agents in the swarm
         terminated = tensordict.get(("next", *self._tuple(k.terminated))).reshape(E, T, -1).all(-1) & mask
         state = next_state = None
         if self.uses_state:
@@ -550,6 +554,7 @@ class EpisodeLoss(LossModule):
             mask=mask,
             state=state,
             next_state=next_state,
+            agent_reward=agent_reward,
         )
 
     # ----------------------------------------------------------------- actor

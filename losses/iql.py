@@ -1,4 +1,4 @@
-"""IQL for continuous actions: independent DDPG learners on the shared team reward."""
+"""IQL for continuous actions: independent DDPG learners on the shared team reward (or each on its own)."""
 
 from __future__ import annotations
 
@@ -17,10 +17,13 @@ class IQLLoss(AgentQLoss):
     observation, action and value. ``loss_actor = -mean_{t,i} Q_i(o_i, mu_i(o_i)) +
     action_penalty * mean(mu^2)``. The critic's parameters may be shared (with an agent
     id, as :class:`code_torchrl.models.AgentCritic`); the learning problems stay
-    independent. See :class:`~code_torchrl.losses.agent_q.AgentQLoss` for the arguments.
+    independent. ``agent_rewards=True`` regresses each ``Q_i`` on agent ``i``'s own reward
+    ``r_{t,i}`` instead of ``r_t`` (data with one reward per agent). See
+    :class:`~code_torchrl.losses.agent_q.AgentQLoss` for the arguments.
     """
 
     def __init__(self, actor: nn.Module, critic: nn.Module, *, n_agents: int, gamma: float = 0.99,
-                 action_penalty: float = 1e-3, value_loss: str = "l2", separate_losses: bool = False):
+                 action_penalty: float = 1e-3, value_loss: str = "l2", separate_losses: bool = False,
+                 agent_rewards: bool = False):
         super().__init__(actor, critic, n_agents=n_agents, mixer=None, gamma=gamma, action_penalty=action_penalty,
-                         value_loss=value_loss, separate_losses=separate_losses)
+                         value_loss=value_loss, separate_losses=separate_losses, agent_rewards=agent_rewards)

@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.objectives import ValueEstimators
 
-from code_torchrl.losses import CoDeLoss, VDNLoss
+from code_torchrl.losses import AgentQLoss, CoDeLoss, VDNLoss
 from code_torchrl.models import AgentCritic, GRUActor
 from test_loss_code import OBS, V, make_batch, make_loss
 
@@ -81,3 +81,24 @@ def test_td_lambda_estimator_says_why_not():
     loss, _, _ = make_loss(n=3)
     with pytest.raises(NotImplementedError, match="allowed: ValueEstimators.TD0 .* Why: the TD target needs the next joint action"):
         loss.make_value_estimator(ValueEstimators.TDLambda)
+
+
+def test_iql_can_learn_from_each_agents_own_reward():
+    from code_torchrl.losses import IQLLoss
+
+    def iql(**kw):
+        torch.manual_seed(1)
+        return IQLLoss(GRUActor(OBS, 3), AgentCritic(3, V * 8), n_agents=3, **kw)
+
+    td = make_batch(n=3)
+    shifted = td.clone()
+    shift = torch.tensor([0.0, 1.0, -1.0]).reshape(1, 1, 3, 1)  # the team reward (mean) stays the same
+    shifted["next", "agents", "reward"] = td["next", "agents", "reward"] + shift * td["collector", "mask"][..., None, None]
+    team, own = iql(), iql(agent_rewards=True)
+    assert torch.equal(team(td)["loss_value"], team(shifted)["loss_value"])  # the default averages
+    torch.testing.assert_close(own(td)["loss_value"], team(td)["loss_value"])  # equal rewards: the same targets
+    assert not torch.allclose(own(shifted)["loss_value"], team(shifted)["loss_value"])
+    with pytest.raises(ValueError, match="agent_rewards=True is invalid with mixer='vdn'"):
+        AgentQLoss(GRUActor(OBS, 3), AgentCritic(3, V * 8), n_agents=3, mixer="vdn", agent_rewards=True)
+    with pytest.raises(ValueError, match=r"needs one reward per agent \[E, T, n=3, 1\]"):
+        own(td.set(("next", "agents", "reward"), td["next", "agents", "reward"][..., :1, :]))
