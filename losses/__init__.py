@@ -11,6 +11,7 @@ from .coma import ComaLoss
 from .common import (
     EpisodeBatch,
     EpisodeLoss,
+    agent_features,
     coalition_counterfactuals,
     default_action_variants,
     epsilon_mixed_probs,
@@ -38,6 +39,7 @@ __all__ = [
     "VDNLoss",
     "EpisodeBatch",
     "EpisodeLoss",
+    "agent_features",
     "coalition_counterfactuals",
     "default_action_variants",
     "epsilon_mixed_probs",

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-from .common import EpisodeLoss, check_loss_args, td_target
+from .common import EpisodeLoss, agent_features, check_loss_args, td_target
 
 __all__ = ["AgentQLoss"]
 
@@ -61,6 +61,8 @@ class AgentQLoss(EpisodeLoss):
 
     out_keys = ["loss_actor", "loss_value", "q_tot", "q_agent", "td_error"]
     critic_signature = "critic(observation [*, n, D], action [*, n]) -> [*, n]"
+    td_critic_input = ("[*, n, D + d]: each agent's own observation and action; its [*, n, 1] output is Q_i, so a "
+                       "decentralised MultiAgentMLP(D + d, 1, n, centralized=False) fits (any action dimension d)")
     #: per-agent critics see no global state
     uses_state = False
 
@@ -92,18 +94,26 @@ class AgentQLoss(EpisodeLoss):
         self.agent_rewards = bool(agent_rewards)
         self._init_actor_critic(actor, critic, separate_losses)
 
-    def agent_values(self, params, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """``Q_i(o_i, a_i)`` ``[*, n]`` for ``observation [*, n, *obs_shape]`` and ``action [*, n]``."""
+    def agent_values(self, params, observation: torch.Tensor, action: torch.Tensor, vector: bool = False) -> torch.Tensor:
+        """``Q_i(o_i, a_i)`` ``[*, n]`` for ``observation [*, n, *obs_shape]`` and ``action [*, n]``
+        (``[*, n, d]`` with ``vector``, for a ``TensorDictModule`` critic)."""
+        if self.td_critic:
+            act = action if vector else action.unsqueeze(-1)
+            obs = observation.reshape(*act.shape[:-1], -1)
+            with params.to_module(self.value_network, preserve_module_state=False):
+                return self._call_td_critic(agent_features(obs, act)).squeeze(-1)
         obs = observation.reshape(*action.shape, -1)
         return self._call_critic(params, obs, action)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        batch, loc, next_loc = self.compact_with_actor(self.checked_batch(tensordict))  # [N] valid steps
+        # [N] valid steps; a TensorDictModule critic takes actions of any dimension d
+        batch, loc, next_loc = self.compact_with_actor(self.checked_batch(tensordict, scalar_actions=not self.td_critic))
 
-        q = self.agent_values(self.value_network_params, batch.observation, batch.action)  # [N, n]
+        vec = batch.vector_actions
+        q = self.agent_values(self.value_network_params, batch.observation, batch.action, vec)  # [N, n]
         with torch.no_grad():
-            q_next = self.agent_values(self.target_value_network_params, batch.next_observation, next_loc)
-        q_pi = self.agent_values(self._cached_detached_value_params, batch.observation, loc)
+            q_next = self.agent_values(self.target_value_network_params, batch.next_observation, next_loc, vec)
+        q_pi = self.agent_values(self._cached_detached_value_params, batch.observation, loc, vec)
 
         if self.mixer == "vdn":
             pred = q.sum(-1)

@@ -14,6 +14,7 @@ from .common import (
     ActionSampler,
     EpisodeBatch,
     EpisodeLoss,
+    agent_features,
     check_loss_args,
     coalition_counterfactuals,
     default_action_variants,
@@ -125,6 +126,9 @@ class CoDeLoss(EpisodeLoss):
 
     out_keys = ["loss_actor", "loss_value", "q_tot", "baseline", "advantage_mean", "advantage_std", "td_error"]
     critic_signature = "critic(state, joint_obs, joint_action, action_mask) -> [*, 1]"
+    td_critic_input = ("[*, n, D + d + 1 (+ S with use_state)]: each agent's observation, its action (zero where "
+                       "masked), its mask bit (and the state); Q is the mean of its [*, n, 1] output over the agents, "
+                       "so a centralised MultiAgentMLP(D + d + 1, 1, n, centralized=True) fits")
 
     def __init__(
         self,
@@ -188,7 +192,15 @@ class CoDeLoss(EpisodeLoss):
     def _critic(self, params, state, obs, action, mask=None) -> torch.Tensor:
         """Critic with the given parameters; returns ``[*]`` (last singleton dim dropped)."""
         with params.to_module(self.value_network, preserve_module_state=False):
-            return self.value_network(state, obs, action, mask).squeeze(-1)
+            if not self.td_critic:
+                return self.value_network(state, obs, action, mask).squeeze(-1)
+            n = self.n_agents
+            vector = action.ndim == obs.ndim + 1  # [*, n, d]; scalar actions are [*, n]
+            act = action if vector else action.unsqueeze(-1)
+            if mask is None:
+                mask = act.new_ones(act.shape[:-1])
+            features = agent_features(obs.reshape(*obs.shape[:-1], n, -1), act, mask, state)
+            return self._call_td_critic(features).mean(-2).squeeze(-1)
 
     def compute_baseline(
         self,

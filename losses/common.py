@@ -41,6 +41,7 @@ __all__ = [
     "td_target",
     "td_lambda_targets",
     "pad_valid",
+    "agent_features",
     "joint_observation",
     "replace_agent_actions",
     "default_action_variants",
@@ -179,6 +180,29 @@ def td_lambda_targets(
         out[:, t] = g
         g_next = g
     return out
+
+
+def agent_features(
+    observation: torch.Tensor,
+    action: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    state: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """One row per agent for a per-agent critic module (e.g. TorchRL's ``MultiAgentMLP``).
+
+    ``observation [*, n, D]``, ``action [*, n, d]``, optional ``mask [*, n]`` (a masked
+    agent's action is zeroed and its mask bit 0) and ``state [*, S]``, broadcast over the
+    leading dims -> ``[*, n, D + d (+ 1 with mask) (+ S with state)]``.
+    """
+    n = observation.shape[-2]
+    parts = [observation, action]
+    if mask is not None:
+        mask = mask.to(action.dtype).unsqueeze(-1)
+        parts = [observation, action * mask, mask]
+    if state is not None:
+        parts.append(state.unsqueeze(-2).expand(*state.shape[:-1], n, state.shape[-1]))
+    lead = torch.broadcast_shapes(*(x.shape[:-2] for x in parts))
+    return torch.cat([x.expand(*lead, n, x.shape[-1]) for x in parts], -1)
 
 
 def pad_valid(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -622,25 +646,48 @@ class EpisodeLoss(LossModule):
         return td.get(out_key)
 
     # ---------------------------------------------------------- actor + critic
-    #: how the loss calls its critic (named in the error for a critic it cannot call)
+    #: how the loss calls an ``nn.Module`` critic (named in the error for a critic it cannot call)
     critic_signature: str = "the tensor signature in the loss's docstring"
+    #: what a ``TensorDictModule`` critic receives under its one in_key; ``None``: not supported
+    td_critic_input: str | None = None
+    #: whether the critic is a ``TensorDictModule`` (set by :meth:`check_critic`)
+    td_critic: bool = False
 
     def check_critic(self, critic: nn.Module) -> None:
-        """One-line ``TypeError`` for a ``TensorDictModule`` critic.
+        """Accept an ``nn.Module`` critic called with tensors, or (where the loss supports it)
+        a ``TensorDictModule`` with one in_key and one out_key, TorchRL's convention: e.g.
+        ``TensorDictModule(MultiAgentMLP(...), in_keys=["critic_in"], out_keys=["q"])``.
 
-        The critic is called with tensors, not a tensordict: counterfactual and
-        coalition joint actions are built in the loss as tensors with extra leading
-        dimensions (``[*, n, J, K, ...]``) that no tensordict of the data holds.
+        The loss builds the critic's inputs itself (counterfactual and coalition joint
+        actions have extra leading dimensions ``[*, n, J, K, ...]`` no tensordict of the data
+        holds), so a ``TensorDictModule`` critic gets them as one per-agent tensor
+        ``[*, n, F]`` (see ``td_critic_input``) and writes ``[*, n, 1]``.
         """
         from tensordict.nn import TensorDictModuleBase
 
-        if isinstance(critic, TensorDictModuleBase):
+        self.td_critic = isinstance(critic, TensorDictModuleBase)
+        if not self.td_critic:
+            return
+        if self.td_critic_input is None:
             inner = getattr(critic, "module", None)
             hint = f" (its inner module, {type(inner).__name__}, may be passed if it has that signature)" if inner is not None else ""
             raise TypeError(
                 f"{type(self).__name__}: the critic is a TensorDictModule ({type(critic).__name__}); allowed: an "
-                f"nn.Module called with tensors, {self.critic_signature}, e.g. code_torchrl.models.CentralCritic{hint}"
+                f"nn.Module called with tensors, {self.critic_signature}{hint}"
             )
+        if len(critic.in_keys) != 1 or len(critic.out_keys) < 1:
+            raise TypeError(
+                f"{type(self).__name__}: a TensorDictModule critic needs exactly one in_key (it receives "
+                f"{self.td_critic_input}) and an out_key for [*, n, 1]; got in_keys={list(critic.in_keys)}, "
+                f"out_keys={list(critic.out_keys)}"
+            )
+
+    def _call_td_critic(self, features: torch.Tensor) -> torch.Tensor:
+        """A ``TensorDictModule`` critic on per-agent features ``[*, n, F]`` -> ``[*, n, 1]``
+        (call inside ``params.to_module(self.value_network)``)."""
+        module = self.value_network
+        td = TensorDict({module.in_keys[0]: features}, batch_size=[], device=features.device)
+        return module(td).get(module.out_keys[0])
 
     def _init_actor_critic(self, actor: nn.Module, critic: nn.Module, separate_losses: bool = False) -> None:
         """Registers ``actor_network`` (no target) and ``value_network`` with target parameters.

@@ -67,14 +67,18 @@ def test_in_keys_select_what_the_loss_needs():
     assert loss.tensor_keys.reward == ("agents", "reward") and loss.tensor_keys.mask is None
 
 
-def test_tensordict_module_critic_is_refused_in_one_line_naming_the_signature():
+def test_tensordict_module_critics_need_one_in_key_and_are_refused_where_unsupported():
+    from test_loss_comparisons import make
+
     actor = GRUActor(OBS, 3)
-    critic = TensorDictModule(torch.nn.Linear(4, 1), in_keys=["x"], out_keys=["q"])
-    with pytest.raises(TypeError, match=r"critic is a TensorDictModule .*critic\(state, joint_obs, joint_action, action_mask\)"):
-        CoDeLoss(actor, critic, n_agents=3)
-    with pytest.raises(TypeError, match=r"critic\(observation \[\*, n, D\], action \[\*, n\]\)"):
-        VDNLoss(actor, critic, n_agents=3)
-    VDNLoss(actor, AgentCritic(3, V * 8), n_agents=3)  # an nn.Module critic is fine
+    two_keys = TensorDictModule(torch.nn.Bilinear(4, 4, 1), in_keys=["x", "y"], out_keys=["q"])
+    with pytest.raises(TypeError, match=r"needs exactly one in_key \(it receives \[\*, n, D \+ d \+ 1"):
+        CoDeLoss(actor, two_keys, n_agents=3)
+    one_key = TensorDictModule(torch.nn.Linear(V * 8 + 1, 1), in_keys=["critic_in"], out_keys=["q"])
+    assert VDNLoss(actor, one_key, n_agents=3).td_critic
+    _, _, shapley_critic = make("shapley")
+    with pytest.raises(TypeError, match=r"ShapleyLoss: the critic is a TensorDictModule .*allowed: an nn.Module"):
+        type(make("shapley")[0])(actor, TensorDictModule(shapley_critic, in_keys=["x"], out_keys=["q"]), n_agents=3)
 
 
 def test_td_lambda_estimator_says_why_not():
