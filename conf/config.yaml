@@ -3,6 +3,7 @@ defaults:
   - schema
   - env: 2u1o
   - algo: code
+  - override hydra/job_logging: delayed  # the log file only appears once something is logged
   - _self_
 
 reward: ave          # ave | min (the paper's r_ave and r_min)
@@ -27,7 +28,3 @@ hydra:
   # nothing is written before the command is validated: code-train saves config.yaml itself,
   # and train.log is only opened when something is logged
   output_subdir: null
-  job_logging:
-    handlers:
-      file:
-        delay: true

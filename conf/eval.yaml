@@ -3,6 +3,7 @@
 defaults:
   - eval_schema
   - env: 3u2o
+  - override hydra/job_logging: delayed  # the log file only appears once something is logged
   - _self_
 
 # planner names (e2coop | orca | apf | straight | random) or code-train checkpoint paths
@@ -46,7 +47,3 @@ hydra:
       ${hydra.help.footer}
   # nothing is written before the request is checked (results.json records the config)
   output_subdir: null
-  job_logging:
-    handlers:
-      file:
-        delay: true

@@ -154,3 +154,10 @@ def test_buffer_file_holds_only_the_filled_rows(finished_run):
     assert state["filled"] == 16
     assert state["rows"]["agents"]["observation"].shape[:2] == (16, 20)
     assert path.stat().st_size < 1_000_000  # the whole 5000-episode storage would be ~50 MB
+
+
+def test_hydras_own_logging_choices_still_work(tmp_path):
+    """The delayed log file is a hydra/job_logging option of its own, so the others still compose."""
+    line = one_error_line(code_train(tmp_path, *TINY, "hydra/job_logging=disabled", "env.n_uavs=0",
+                                     f"hydra.run.dir={tmp_path / 'run'}"))
+    assert "n_uavs=0 is invalid" in line and list(tmp_path.iterdir()) == []
