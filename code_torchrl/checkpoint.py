@@ -49,8 +49,10 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # a foreign or damaged file: say so in one line
-        raise ValueError(f"checkpoint {str(path)!r} cannot be read as a code-torchrl checkpoint: {err}") from None
+    except Exception as err:  # a foreign or damaged file: say so in one line (torch's own message has many)
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        first = first if len(first) <= 120 else first[:117] + "..."
+        raise ValueError(f"checkpoint {str(path)!r} cannot be read as a code-torchrl checkpoint ({first})") from None
 
 
 def save_json(path: str | os.PathLike, data: Any) -> None:

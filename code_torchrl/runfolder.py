@@ -41,17 +41,25 @@ def buffer_name(episodes: int) -> str:
 
 
 class RunFolder:
-    """One run folder, read once (``checkpoint.pt`` is loaded at most once)."""
+    """One run folder, read once (``checkpoint.pt`` is loaded at most once).
 
-    def __init__(self, path: str | Path) -> None:
+    ``overwrite=True`` reads nothing: the folder's content is moved aside unread, so even a
+    damaged run can be set aside by ``train.overwrite=true``.
+    """
+
+    def __init__(self, path: str | Path, overwrite: bool = False) -> None:
         self.path = Path(path)
         self.checkpoint_path = self.path / CHECKPOINT
         if self.path.exists() and not self.path.is_dir():
             raise ConfigError(f"run_dir={str(self.path)!r} is invalid: it is a file; allowed: a folder (new or a code-train run's)")
-        self.checkpoint: dict[str, Any] | None = load_checkpoint(self.checkpoint_path) if self.checkpoint_path.is_file() else None
+        self.checkpoint: dict[str, Any] | None = None
+        self.saved_config: dict[str, Any] | None = None
+        self.summary: dict[str, Any] | None = None
+        if overwrite:
+            return
+        self.checkpoint = load_checkpoint(self.checkpoint_path) if self.checkpoint_path.is_file() else None
         self.saved_config = self._saved_config()
         summary_path = self.path / SUMMARY
-        self.summary: dict[str, Any] | None = None
         if summary_path.is_file():
             try:
                 self.summary = json.loads(summary_path.read_text())
@@ -115,12 +123,17 @@ class RunFolder:
     def commit(self, cfg: DictConfig) -> None:
         """The first write of a validated command: move an old run aside or clean up, then save the config."""
         if self.path.is_dir():
-            removed = self.remove_stale(keep=self.buffer_file())
+            # under overwrite the checkpoint was not read: only torn temporary files go, the rest moves aside
+            removed = self.remove_stale(keep=self.buffer_file(), buffers=not cfg.train.overwrite)
             if removed:
                 log.info("%s: removed %s (left by an interrupted run)", self.path, ", ".join(sorted(removed)))
         if cfg.train.overwrite and self.path.is_dir() and any(self.path.iterdir()):
             # keep the earlier run, out of the way of the new one's logs and report
-            previous = self.path / f"previous-{time.strftime('%Y%m%d-%H%M%S')}"
+            stamp = time.strftime('%Y%m%d-%H%M%S')
+            previous = self.path / f"previous-{stamp}"
+            k = 2
+            while previous.exists():  # two overwrites within one second
+                previous, k = self.path / f"previous-{stamp}-{k}", k + 1
             previous.mkdir()
             for item in list(self.path.iterdir()):
                 if not item.name.startswith("previous-") and item.name != "train.log":
@@ -137,7 +150,7 @@ class RunFolder:
             return None
         return self.checkpoint.get("buffer_file", LEGACY_BUFFER)
 
-    def remove_stale(self, keep: str | None) -> list[str]:
+    def remove_stale(self, keep: str | None, buffers: bool = True) -> list[str]:
         """Delete temporary files of killed atomic writes and buffers no checkpoint names.
 
         A kill between the buffer's and the checkpoint's write leaves a buffer newer than
@@ -145,7 +158,7 @@ class RunFolder:
         """
         removed = []
         for item in self.path.iterdir():
-            stale_buffer = _BUFFER.fullmatch(item.name) and item.name != keep
+            stale_buffer = buffers and _BUFFER.fullmatch(item.name) and item.name != keep
             if item.is_file() and (stale_buffer or _PARTIAL.fullmatch(item.name)):
                 item.unlink()
                 removed.append(item.name)

@@ -124,7 +124,7 @@ class Trainer:
         self.run_dir = Path(cfg.run_dir)
         self.checkpoint_path = self.run_dir / CHECKPOINT
         if folder is None:
-            folder = RunFolder(self.run_dir)
+            folder = RunFolder(self.run_dir, overwrite=cfg.train.overwrite)
             folder.check(cfg, allow_finished=False)
         self.folder = folder
         torch.manual_seed(cfg.seed)
@@ -402,7 +402,7 @@ def finished_summary(cfg: DictConfig) -> dict[str, Any] | None:
     Rerunning a sweep then skips finished runs instead of failing on their checkpoints;
     a folder holding another config raises :class:`ConfigError` naming the keys that differ.
     """
-    return RunFolder(cfg.run_dir).finished(cfg)
+    return RunFolder(cfg.run_dir, overwrite=cfg.train.overwrite).finished(cfg)
 
 
 def prepare(cfg: DictConfig) -> Trainer | dict[str, Any]:
@@ -411,7 +411,7 @@ def prepare(cfg: DictConfig) -> Trainer | dict[str, Any]:
     Nothing is written to the run folder unless every check passed.
     """
     validate(cfg)
-    folder = RunFolder(cfg.run_dir)
+    folder = RunFolder(cfg.run_dir, overwrite=cfg.train.overwrite)
     done = folder.check(cfg)
     return done if done is not None else Trainer(cfg, folder)
 

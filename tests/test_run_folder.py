@@ -161,3 +161,15 @@ def test_hydras_own_logging_choices_still_work(tmp_path):
     line = one_error_line(code_train(tmp_path, *TINY, "hydra/job_logging=disabled", "env.n_uavs=0",
                                      f"hydra.run.dir={tmp_path / 'run'}"))
     assert "n_uavs=0 is invalid" in line and list(tmp_path.iterdir()) == []
+
+
+def test_damaged_checkpoint_is_one_line_and_overwrite_sets_it_aside(finished_run, tmp_path):
+    run = copy_of(finished_run, tmp_path)
+    (run / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    before = snapshot(run)
+    line = one_error_line(code_train(tmp_path, *TINY, "train.resume=true", "train.episodes=24", f"hydra.run.dir={run}"))
+    assert "cannot be read as a code-torchrl checkpoint" in line and snapshot(run) == before
+    proc = code_train(tmp_path, *TINY, "train.overwrite=true", f"hydra.run.dir={run}")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    (previous,) = run.glob("previous-*")
+    assert (previous / "checkpoint.pt").read_bytes() == b"not a checkpoint"
