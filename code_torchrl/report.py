@@ -1,11 +1,13 @@
 """``code-report RUN_DIR``: Table 1, learning curves and evaluation summary of a sweep.
 
-Reads every run below ``RUN_DIR`` (a folder with ``config.yaml`` and TensorBoard events,
-as ``code-train`` writes them) with TensorBoard's own event reader, groups runs by
+Reads every run below ``RUN_DIR`` (a folder with ``config.yaml`` and TensorBoard events
+or TorchRL CSV scalars, as ``code-train`` writes them with ``logger=tensorboard|csv``), groups runs by
 scenario × reward × algorithm and aggregates over seeds:
 
 * ``table1.md`` / ``table1.csv``: mean ± std across seeds of each run's mean training
-  reward over its last 100 episodes (and the paper's within-run std, pooled);
+  reward over its last 100 episodes (and the paper's within-run std, pooled), and beside it
+  the interquartile mean with its 95 % stratified-bootstrap CI across seeds (``rliable``,
+  the ``stats`` extra; left out without it);
 * ``learning_curves.png`` / ``.pdf``: one panel per scenario × reward, per algorithm the
   seed-mean of a 100-episode moving average with a ±1 std band across seeds;
 * ``table1_vs_paper.md``: our Table 1 beside the paper's (its values and ranks) for the
@@ -57,6 +59,7 @@ class Run:
     seed: int
     rewards: list[float] = field(default_factory=list)
     summary: dict | None = None
+    config: dict = field(default_factory=dict)
 
     @property
     def group(self) -> tuple[str, str]:
@@ -77,22 +80,70 @@ def read_scalars(tb_dir: Path, tag: str) -> list[float]:
     return [points[step] for step in sorted(points)]
 
 
-def find_runs(root: Path) -> list[Run]:
+def read_csv_scalars(csv_dir: Path, tag: str) -> list[float]:
+    """Values of ``tag`` from TorchRL's CSV logger (``csv/scalars/<tag>.csv``: ``step,value`` rows), by step."""
+    path = csv_dir / "scalars" / f"{tag}.csv"
+    points: dict[int, float] = {}
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            step, _, value = line.partition(",")
+            if value:
+                points[int(step)] = float(value)  # a resumed run re-logs the episodes after its checkpoint: last wins
+    return [points[step] for step in sorted(points)]
+
+
+def read_run_scalars(run_dir: Path, tag: str) -> list[float]:
+    """``tag`` of a run logged with ``logger=tensorboard`` (``tensorboard/``) or ``logger=csv`` (``csv/``)."""
+    if (run_dir / "tensorboard").is_dir():
+        return read_scalars(run_dir / "tensorboard", tag)
+    return read_csv_scalars(run_dir / "csv", tag)
+
+
+def _run_of(run_dir: Path, cfg_path: Path) -> Run:
+    """The run described by ``config.yaml``; ``ValueError`` naming what is wrong with it."""
     import yaml
 
-    runs = []
-    for cfg_path in sorted(root.rglob("config.yaml")):
-        run_dir = cfg_path.parent
-        if not (run_dir / "tensorboard").is_dir() or any(p.startswith("previous-") for p in run_dir.parts):
-            continue
+    try:
         cfg = yaml.safe_load(cfg_path.read_text())
+    except yaml.YAMLError as err:
+        raise ValueError(f"config.yaml is not valid YAML ({str(err).splitlines()[0]})") from None
+    if not isinstance(cfg, dict):
+        raise ValueError("config.yaml is not a mapping of settings")
+    try:
         algo = cfg["algo"]["name"]
         if algo in ("code", "naive_default"):
             algo += f"[{cfg['algo'].get('actor_update')}]"  # the two actor updates are different learners
-        run = Run(run_dir, cfg["env"]["name"], cfg["reward"], algo, int(cfg["seed"]))
-        run.rewards = read_scalars(run_dir / "tensorboard", REWARD_TAG)
-        summary_path = run_dir / "summary.json"
+        run = Run(run_dir, cfg["env"]["name"], cfg["reward"], algo, int(cfg["seed"]), config=cfg)
+    except KeyError as err:
+        raise ValueError(f"config.yaml has no {err} (expected algo.name, env.name, reward and seed)") from None
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"config.yaml has an unusable algo.name, env.name, reward or seed ({err})") from None
+    summary_path = run_dir / "summary.json"
+    try:
         run.summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
+    except ValueError as err:
+        raise ValueError(f"summary.json is not valid JSON ({err})") from None
+    return run
+
+
+def find_runs(root: Path, skipped: list[str] | None = None) -> list[Run]:
+    """The runs below ``root``; a run whose files cannot be read is left out with a warning on
+    stderr (and in ``skipped``), so one damaged folder does not stop the report."""
+    runs = []
+    for cfg_path in sorted(root.rglob("config.yaml")):
+        run_dir = cfg_path.parent
+        logged = (run_dir / "tensorboard").is_dir() or (run_dir / "csv").is_dir()
+        if not logged or any(p.startswith("previous-") for p in run_dir.parts):
+            continue
+        try:
+            run = _run_of(run_dir, cfg_path)
+        except ValueError as err:
+            note = f"{run_dir.relative_to(root) if run_dir != root else run_dir}: {err}"
+            print(f"code-report: warning: skipped {note}", file=sys.stderr)
+            if skipped is not None:
+                skipped.append(note)
+            continue
+        run.rewards = read_run_scalars(run_dir, REWARD_TAG)
         runs.append(run)
     return runs
 
@@ -124,11 +175,12 @@ def _algos(runs: list[Run]) -> list[str]:
 
 
 def _fmt(values: list[float]) -> str:
+    """``mean ± std`` across values; one value alone has no spread to show."""
     if not values:
         return "—"
-    mean = statistics.fmean(values)
-    std = statistics.stdev(values) if len(values) > 1 else 0.0
-    return f"{mean:.2f} ± {std:.2f}"
+    if len(values) == 1:
+        return f"{values[0]:.2f}"
+    return f"{statistics.fmean(values):.2f} ± {statistics.stdev(values):.2f}"
 
 
 def _cells(runs: list[Run]) -> dict[tuple, list[Run]]:
@@ -138,6 +190,57 @@ def _cells(runs: list[Run]) -> dict[tuple, list[Run]]:
         if r.rewards:
             cells[(r.group, r.algo)].append(r)
     return cells
+
+
+def pooled_config_differences(runs: list[Run]) -> list[str]:
+    """One line per table cell whose seeds were run with different settings (seed and budget keys aside)."""
+    from code_torchrl.config import comparable_saved
+
+    lines = []
+    for (group, algo), chosen in sorted(_cells(runs).items()):
+        configs = [comparable_saved({k: v for k, v in r.config.items() if k != "seed"}) for r in chosen]
+        keys = sorted({key for c in configs for key in c if len({repr(other.get(key)) for other in configs}) > 1})
+        if keys:
+            values = "; ".join(f"{key} ({' | '.join(sorted({repr(c.get(key)) for c in configs}))})" for key in keys)
+            lines.append(f"{_setting(group)} {algo} pools {len(chosen)} runs whose configs differ in {values}")
+    return lines
+
+
+STATS_MISSING = ("IQM and bootstrap CIs left out: they need rliable, "
+                 "pip install -c constraints.txt -e '.[stats]'")
+
+
+def has_rliable() -> bool:
+    """Whether rliable imports (the ``stats`` extra; it also fails to import beside pandas 3)."""
+    try:
+        import rliable.library  # noqa: F401
+    except (ImportError, TypeError):
+        return False
+    return True
+
+
+def iqm_ci(values: list[float], reps: int = 2000, seed: int = 0) -> tuple[float, float, float] | None:
+    """Interquartile mean across seeds and its 95 % stratified-bootstrap CI (rliable, ``reps``
+    resamples from a fixed seed, so the report is reproducible); ``None`` without rliable."""
+    if not has_rliable():
+        return None
+    import warnings
+
+    from rliable import library, metrics
+
+    scores = {"cell": np.asarray(values, dtype=float).reshape(-1, 1)}  # runs x tasks, one task per cell
+    with warnings.catch_warnings():  # arch deprecates the RandomState that rliable passes on
+        warnings.simplefilter("ignore", FutureWarning)
+        point, interval = library.get_interval_estimates(
+            scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=np.random.RandomState(seed))
+    return float(point["cell"][0]), float(interval["cell"][0, 0]), float(interval["cell"][1, 0])
+
+
+def _fmt_stats(values: list[float]) -> str:
+    """``mean ± std`` and, with rliable and two or more seeds, ``IQM [95 % CI]``, in one cell."""
+    text = _fmt(values)
+    stats = iqm_ci(values) if len(values) > 1 else None
+    return text if stats is None else f"{text}<br>IQM {stats[0]:.2f} [{stats[1]:.2f}, {stats[2]:.2f}]"
 
 
 def _ranks(means: dict[str, float]) -> dict[str, int]:
@@ -156,13 +259,17 @@ def table1(runs: list[Run], last: int, out: Path) -> str:
             chosen = cells.get((group, algo), [])
             per_seed = [statistics.fmean(r.rewards[-last:]) for r in chosen]
             pooled = [v for r in chosen for v in r.rewards[-last:]]
-            row.append(f"{_fmt(per_seed)} (n={len(per_seed)})" if per_seed else "—")
+            row.append(f"{_fmt_stats(per_seed)} (n={len(per_seed)})" if per_seed else "—")
+            stats = iqm_ci(per_seed) if len(per_seed) > 1 else None
             rows_csv.append({
                 "scenario": group[0], "reward": group[1], "algo": algo, "seeds": len(per_seed),
                 "mean": statistics.fmean(per_seed) if per_seed else math.nan,
                 "std_across_seeds": statistics.stdev(per_seed) if len(per_seed) > 1 else math.nan,
                 "std_pooled_episodes": statistics.pstdev(pooled) if pooled else math.nan,
                 "episodes_per_seed": ",".join(str(len(r.rewards)) for r in chosen),
+                "iqm": stats[0] if stats else math.nan,
+                "iqm_ci95_low": stats[1] if stats else math.nan,
+                "iqm_ci95_high": stats[2] if stats else math.nan,
             })
         rows.append((_setting(group), row))
     text = _matrix("scenario", algos, rows)
@@ -216,42 +323,53 @@ def moving_average(values: list[float], window: int) -> np.ndarray:
     return np.convolve(x, kernel, mode="valid")
 
 
-def learning_curves(runs: list[Run], window: int, out: Path) -> None:
+CURVE_LEGEND = "line: mean over seeds; band: ± 1 std across seeds"
+
+
+def learning_curves(runs: list[Run], window: int, out: Path) -> list[tuple[tuple[str, str], str, int]]:
+    """Draw the curves; returns ``(setting, legend label, points)`` of each line drawn."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     groups = sorted({r.group for r in runs if r.rewards})
+    drawn: list[tuple[tuple[str, str], str, int]] = []
     if not groups:
-        return
+        return drawn
     cols = min(2, len(groups))
     rows = math.ceil(len(groups) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 4 * rows), squeeze=False)
     algos = _algos(runs)
     colors = {algo: plt.get_cmap("tab10")(i % 10) for i, algo in enumerate(algos)}  # one colour per algorithm in every panel
     for ax, group in zip(axes.flat, groups):
+        # runs shorter than the window are smoothed less, so that they still draw a curve
+        shortest = min(len(r.rewards) for r in runs if r.group == group and r.rewards)
+        w = min(window, max(1, shortest // 5))
         for algo in algos:
-            curves = [moving_average(r.rewards, window) for r in runs if r.group == group and r.algo == algo and r.rewards]
+            curves = [moving_average(r.rewards, w) for r in runs if r.group == group and r.algo == algo and r.rewards]
             if not curves:
                 continue
             length = min(len(c) for c in curves)
             stack = np.stack([c[:length] for c in curves])
             mean, std = stack.mean(0), stack.std(0)
-            x = np.arange(length) + min(window, length)
-            ax.plot(x, mean, label=f"{algo} ({len(curves)})", color=colors[algo])
+            x = np.arange(length) + w
+            label = f"{algo} ({len(curves)} seed{'s' if len(curves) > 1 else ''})"
+            ax.plot(x, mean, label=label, color=colors[algo], marker="o" if length == 1 else None)
+            drawn.append((group, label, length))
             ax.fill_between(x, mean - std, mean + std, alpha=0.2, color=colors[algo])
         ax.set_title(f"{group[0].upper()} with r_{group[1]}")
         ax.set_xlabel("training episode")
-        ax.set_ylabel(f"episode reward ({window}-episode mean)")
+        ax.set_ylabel(f"episode reward ({w}-episode mean)" + (f", window cut from {window}" if w < window else ""))
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, title=CURVE_LEGEND, title_fontsize=7)
     for ax in list(axes.flat)[len(groups):]:
         ax.set_visible(False)
     fig.tight_layout()
     fig.savefig(out / "learning_curves.png", dpi=120)
     fig.savefig(out / "learning_curves.pdf")
     plt.close(fig)
+    return drawn
 
 
 def _reached(summaries: list[dict], level: str) -> str:
@@ -270,7 +388,7 @@ def evaluation(finished: list[Run], out: Path) -> str:
             if summaries:
                 chosen = [s["eval"] for s in summaries]
                 lines.append(
-                    f"| {_setting(group)} | {algo} | {len(chosen)} | {_fmt([c['success_rate'] for c in chosen])} | "
+                    f"| {_setting(group)} | {algo} | {len(chosen)} | {_fmt_stats([c['success_rate'] for c in chosen])} | "
                     f"{_fmt([c['collision_rate'] for c in chosen])} | {_fmt([c['episode_reward'] for c in chosen])} | "
                     f"{_fmt([s.get('eval_last', s['eval'])['success_rate'] for s in summaries])} | "
                     f"{_fmt([s['wall_time_s'] for s in summaries])} | {_reached(summaries, '0.90')} | {_reached(summaries, '0.95')} |"
@@ -286,7 +404,7 @@ def test_metric_tables(finished: list[Run]) -> str:
     groups = sorted({r.group for r in finished})
     return "\n".join(
         _matrix(title, algos, [
-            (_setting(group), [_fmt([r.summary["eval"][key] for r in finished if r.group == group and r.algo == algo])
+            (_setting(group), [_fmt_stats([r.summary["eval"][key] for r in finished if r.group == group and r.algo == algo])
                                for algo in algos])
             for group in groups
         ])
@@ -295,11 +413,14 @@ def test_metric_tables(finished: list[Run]) -> str:
 
 
 def report(root: Path, out: Path | None = None, last: int = 100, window: int = 100) -> str:
-    if not root.is_dir():
+    if not root.exists():
         raise FileNotFoundError(f"run folder {str(root)!r} does not exist")
-    runs = find_runs(root)
+    if not root.is_dir():
+        raise NotADirectoryError(f"{str(root)!r} is not a directory; allowed: a folder holding code-train runs")
+    skipped: list[str] = []
+    runs = find_runs(root, skipped)
     if not runs:
-        raise ValueError(f"no runs under {str(root)!r}: expected folders with config.yaml and tensorboard/ (written by code-train)")
+        raise ValueError(f"no runs under {str(root)!r}: expected folders with config.yaml and tensorboard/ or csv/ (written by code-train)")
     out = out or root / "report"
     out.mkdir(parents=True, exist_ok=True)
     empty = [r for r in runs if not r.rewards]
@@ -311,6 +432,15 @@ def report(root: Path, out: Path | None = None, last: int = 100, window: int = 1
                      + ", ".join(f"{r.path.relative_to(root)} ({len(r.rewards)} episodes)" for r in unfinished))
     if empty:
         notes.append("without any logged episode (left out): " + ", ".join(str(r.path.relative_to(root)) for r in empty))
+    if skipped:
+        notes.append("unreadable (left out): " + "; ".join(skipped))
+    if not has_rliable():
+        notes.append(STATS_MISSING)
+    else:
+        notes.append("IQM [95 % CI]: interquartile mean across seeds, stratified bootstrap (rliable, 2000 resamples)")
+    for line in pooled_config_differences(used):
+        print(f"code-report: warning: {line}", file=sys.stderr)
+        notes.append(f"warning: {line}")
     text = "## Table 1\n\n" + table1(used, last, out)
     beside = paper_comparison(used, last, out)
     if beside:
@@ -337,7 +467,7 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(f"--{name}={getattr(args, name)} is invalid; allowed: an integer >= 1")
     try:
         text = report(args.run_dir, args.out, args.last, args.window)
-    except (FileNotFoundError, ValueError) as err:
+    except (OSError, ValueError) as err:
         print(f"code-report: error: {err}", file=sys.stderr)
         sys.exit(2)
     print(text)

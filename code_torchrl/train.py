@@ -2,7 +2,7 @@
 
     code-train                                   # CoDe on 2U1O, r_ave, seed 0
     code-train env=3u2o reward=min algo=vdn      # any scenario × reward × algorithm
-    code-train -m seed=0,1,2                     # a multirun, one folder per run
+    code-train -m seed=0,1,2                     # a multirun, one folder per configuration
     code-train train.resume=true                 # continue the run in the same folder
 
 Data path: a ``Collector`` over the batched ``SwarmAvoidanceEnv`` yields complete
@@ -13,8 +13,8 @@ losses and ε go to TensorBoard, checkpoints and a JSON summary to the run folde
 """
 from __future__ import annotations
 
+import contextlib
 import functools
-import json
 import logging
 import math
 import sys
@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.envs import Compose, InitTracker, TransformedEnv
-from torchrl.record.loggers.tensorboard import TensorboardLogger
+from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from code_torchrl.algorithms import Learner, build_learner
@@ -38,11 +38,16 @@ from code_torchrl.checkpoint import load_checkpoint, save_checkpoint, save_json
 from code_torchrl.config import ConfigError, register_configs, validate
 from code_torchrl.envs import SwarmAvoidanceEnv
 from code_torchrl.evaluation import evaluate, summarise
+from code_torchrl.runfolder import CHECKPOINT, LEGACY_BUFFER, SUMMARY, RunFolder, buffer_name, remove_if_empty
 
-CHECKPOINT = "checkpoint.pt"
-BUFFER = "buffer.pt"
-SUMMARY = "summary.json"
 EPISODE_SCALARS = ("episode_reward", "success", "collision", "min_dist_u2o", "min_dist_u2u", "energy", "steps")
+TIMERS = ("collection_s", "update_s", "evaluation_s")
+# final test metrics written beside the settings, so TensorBoard's HParams view links the two
+HPARAM_METRICS = {
+    "hparams/test_success_rate": ("eval", "success_rate"), "hparams/test_collision_rate": ("eval", "collision_rate"),
+    "hparams/test_episode_reward": ("eval", "episode_reward"), "hparams/test_last_success_rate": ("eval_last", "success_rate"),
+    "hparams/train_last100_reward_mean": ("train_last100_reward_mean", None),
+}
 
 register_configs()
 
@@ -108,16 +113,23 @@ def make_collector(cfg: DictConfig, env: TransformedEnv, learner: Learner) -> Co
 
 
 class Trainer:
-    """Owns one run: its folder, environments, learner, buffer, logger and counters."""
+    """Owns one run: its folder, environments, learner, buffer, logger and counters.
 
-    def __init__(self, cfg: DictConfig) -> None:
+    Everything is built and checked before the first write to the run folder, so a
+    rejected command (a bad value, another config in the folder) leaves the folder as it was.
+    """
+
+    def __init__(self, cfg: DictConfig, folder: RunFolder | None = None) -> None:
         self.cfg = cfg
         self.run_dir = Path(cfg.run_dir)
         self.checkpoint_path = self.run_dir / CHECKPOINT
-        self._check_run_dir()
+        if folder is None:
+            folder = RunFolder(self.run_dir, overwrite=cfg.train.overwrite)
+            folder.check(cfg, allow_finished=False)
+        self.folder = folder
         torch.manual_seed(cfg.seed)
         torch.set_num_threads(cfg.train.threads)
-        probe = make_env(cfg, cfg.train.num_envs, cfg.seed)
+        probe = make_env(cfg, cfg.train.num_envs, cfg.seed)  # checks the env values
         self.learner: Learner = build_learner(cfg, probe)
         self.env = make_env(cfg, cfg.train.num_envs, cfg.seed, self.learner.actor)
         # periodic evaluations (and the choice of the best actor) use validation seeds;
@@ -129,76 +141,95 @@ class Trainer:
         self.updates = 0
         self.update_credit = 0.0
         self.elapsed_before = 0.0
+        self.frames = 0  # environment steps of the episodes trained on (counters/total_frames)
+        self.timers = dict.fromkeys(TIMERS, 0.0)
         self.recent = {key: deque(maxlen=100) for key in EPISODE_SCALARS}
         self.last_eval: dict[str, float] = {}
         self.first_success: dict[str, float] = {}
         self.best: dict[str, Any] = {"score": None, "episode": -1, "actor": None}
-        if cfg.train.resume and self.checkpoint_path.exists():
-            self._load()
-        self.logger = TensorboardLogger(exp_name="tensorboard", log_dir=str(self.run_dir))
-        if self.episodes == 0:
-            self.logger.log_hparams(flat_hparams(cfg))
-
-    # ------------------------------------------------------------------ run folder
-    def _check_run_dir(self) -> None:
-        exists = self.checkpoint_path.exists()
-        if exists and not (self.cfg.train.resume or self.cfg.train.overwrite):
-            raise ConfigError(
-                f"run folder {str(self.run_dir)!r} already holds a checkpoint; pass train.resume=true to continue it "
-                "or train.overwrite=true to start again (the earlier run is moved to a previous-* subfolder)"
-            )
-        if self.cfg.train.overwrite and self.run_dir.is_dir() and any(self.run_dir.iterdir()):
-            # keep the earlier run, out of the way of the new one's logs and report
-            previous = self.run_dir / f"previous-{time.strftime('%Y%m%d-%H%M%S')}"
-            previous.mkdir()
-            for item in list(self.run_dir.iterdir()):
-                if not item.name.startswith("previous-") and item.name != "train.log":
-                    item.rename(previous / item.name)
-        if self.cfg.train.resume and not exists:
-            logging.getLogger(__name__).info("train.resume=true but no checkpoint in %s: starting a new run", self.run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        OmegaConf.save(self.cfg, self.run_dir / "config.yaml")
+        if cfg.train.resume and folder.checkpoint is not None:
+            self._load(folder.checkpoint)
+        folder.commit(cfg)  # the first write
+        # TorchRL's loggers: run_dir/tensorboard/ (events) or run_dir/csv/scalars/<tag>.csv
+        self.logger = get_logger(cfg.logger, logger_name=str(self.run_dir), experiment_name=cfg.logger)
+        if self.episodes == 0 and cfg.logger == "csv":
+            self.logger.log_hparams(flat_hparams(cfg))  # TensorBoard gets them with the test metrics at the end
 
     # ------------------------------------------------------------------ checkpoints
     def _save(self) -> None:
+        """Buffer first, then the checkpoint that names it, then the buffers no checkpoint names.
+
+        A kill at any point leaves a checkpoint and the buffer saved with it: a newer buffer
+        without its checkpoint is never loaded (and is removed at the next start).
+        """
         base = self.env.base_env
-        save_checkpoint(self.run_dir / BUFFER, {"buffer": self.buffer.state_dict()})
+        buffer_file = None
+        if not self.learner.on_policy:
+            buffer_file = buffer_name(self.episodes)
+            save_checkpoint(self.run_dir / buffer_file, {"buffer": self.buffer.state_dict(), "episodes": self.episodes})
         save_checkpoint(self.checkpoint_path, {
-            "format": 1,
+            "format": 2,
             "config": OmegaConf.to_container(self.cfg, resolve=True),
             "learner": self.learner.state_dict(),
+            "buffer_file": buffer_file,
             "counters": {"episodes": self.episodes, "updates": self.updates, "update_credit": self.update_credit,
-                         "elapsed": self.elapsed()},
+                         "elapsed": self.elapsed(), "frames": self.frames, "timers": dict(self.timers)},
             "recent": {key: list(values) for key, values in self.recent.items()},
             "first_success": dict(self.first_success),
             "best": dict(self.best),
             "rng": {"torch": torch.get_rng_state(), "env": base.rng.get_state()},
             "actor_spec": {"n_uavs": base.n_uavs, "n_obstacles": base.n_obstacles, "obs_shape": list(base.observation_spec["agents", "observation"].shape[2:])},
         })
+        self.folder.remove_stale(keep=buffer_file)
+        (self.run_dir / LEGACY_BUFFER).unlink(missing_ok=True)
 
-    def _load(self) -> None:
-        state = load_checkpoint(self.checkpoint_path, map_location=self.cfg.device)
+    def _load(self, state: dict[str, Any]) -> None:
+        """Restore the run from its checkpoint (read only: nothing is written here)."""
         self.learner.load_state_dict(state["learner"])
         counters = state["counters"]
         self.episodes, self.updates = int(counters["episodes"]), int(counters["updates"])
         self.update_credit, self.elapsed_before = float(counters["update_credit"]), float(counters["elapsed"])
+        self.frames = int(counters.get("frames", 0))  # checkpoints before format 2 have no frame count or timers
+        self.timers.update(counters.get("timers", {}))
         for key, values in state["recent"].items():
             self.recent[key].extend(values)
         self.first_success = dict(state["first_success"])
         self.best = dict(state["best"])
         torch.set_rng_state(state["rng"]["torch"])
         self.env.base_env.rng.set_state(state["rng"]["env"])
-        buffer_path = self.run_dir / BUFFER
-        if buffer_path.exists():
-            self.buffer.load_state_dict(load_checkpoint(buffer_path, map_location=self.cfg.device)["buffer"])
-        elif not self.learner.on_policy:
+        if self.learner.on_policy:
+            return
+        name = state.get("buffer_file", LEGACY_BUFFER)
+        buffer_path = self.run_dir / name if name else None
+        if buffer_path is not None and buffer_path.exists():
+            saved = load_checkpoint(buffer_path, map_location=self.cfg.device)
+            if name != LEGACY_BUFFER and saved.get("episodes") != self.episodes:
+                raise ValueError(f"{buffer_path} holds the buffer of episode {saved.get('episodes')}, "
+                                 f"but {self.checkpoint_path} is at episode {self.episodes}; they do not belong together")
+            self.buffer.load_state_dict(saved["buffer"])
+        else:
             logging.getLogger(__name__).warning(
-                "%s has no %s (train.keep_buffer=false removed it): resuming with an empty replay buffer",
-                self.run_dir, BUFFER)
+                "%s has no replay buffer (train.keep_buffer=false removed it): resuming with an empty replay buffer",
+                self.run_dir)
 
     # ------------------------------------------------------------------ loop
     def elapsed(self) -> float:
         return self.elapsed_before + time.perf_counter() - self.start
+
+    @contextlib.contextmanager
+    def _timed(self, timer: str):
+        """Adds the block's wall time to ``self.timers[timer]`` (logged as ``time/<timer>``)."""
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timers[timer] += time.perf_counter() - start
+
+    def _log_counters(self) -> None:
+        """Frames and timers beside the episode axis, so runs of other batch sizes compare."""
+        self.logger.log_scalar("counters/total_frames", self.frames, step=self.episodes)
+        for key, value in self.timers.items():
+            self.logger.log_scalar(f"time/{key}", value, step=self.episodes)
 
     def _log_episodes(self, batch: TensorDictBase) -> None:
         metrics = episode_metrics(batch)
@@ -255,37 +286,50 @@ class Trainer:
     def run(self) -> dict[str, Any]:
         cfg = self.cfg
         self.start = time.perf_counter()
-        n = cfg.train.num_envs
         collector = make_collector(cfg, self.env, self.learner)
         bar = tqdm(total=cfg.train.episodes, initial=self.episodes, disable=not cfg.train.progress, unit="ep", dynamic_ncols=True)
         next_eval = (self.episodes // cfg.train.eval_every + 1) * cfg.train.eval_every
         next_ckpt = (self.episodes // cfg.train.checkpoint_every + 1) * cfg.train.checkpoint_every
         info: dict[str, float] = {}
         try:
-            for batch in collector:
+            # a run killed after its last checkpoint but before its summary only needs the test
+            batches = iter(collector if self.episodes < cfg.train.episodes else ())
+            while True:
+                with self._timed("collection_s"):
+                    batch = next(batches, None)
+                if batch is None:
+                    break
+                if self.episodes + batch.shape[0] > cfg.train.episodes:
+                    # the last batch keeps only the episodes the budget asks for (the run is exactly
+                    # train.episodes long even when that is no multiple of train.num_envs)
+                    batch = batch[: cfg.train.episodes - self.episodes]
                 k = batch.shape[0]
                 self._log_episodes(batch)
                 self.episodes += k
+                self.frames += int(batch.get(MASK_KEY).sum())
                 self.learner.exploration.step(k)
-                if self.learner.on_policy:  # e.g. COMA: each fresh batch once, no replay buffer
-                    info = self.learner.update(batch)
-                    self.updates += 1
-                else:
-                    self.buffer.extend(batch)
-                    for _ in range(self._updates_for(k)):
-                        info = self.learner.update(self.buffer.sample())
+                with self._timed("update_s"):
+                    if self.learner.on_policy:  # e.g. COMA: each fresh batch once, no replay buffer
+                        info = self.learner.update(batch)
                         self.updates += 1
+                    else:
+                        self.buffer.extend(batch)
+                        for _ in range(self._updates_for(k)):
+                            info = self.learner.update(self.buffer.sample())
+                            self.updates += 1
+                    collector.update_policy_weights_()
                 if info:
                     for key, value in info.items():
                         self.logger.log_scalar(f"loss/{key}", value, step=self.episodes)
-                collector.update_policy_weights_()
+                self._log_counters()
                 bar.update(k)
                 bar.set_postfix(reward=f"{_mean(self.recent['episode_reward']):.2f}",
                                 success=f"{_mean(self.recent['success']):.2f}", eps=f"{float(self.learner.exploration.eps):.2f}")
                 finished = self.episodes >= cfg.train.episodes or (
                     cfg.train.time_budget_s > 0 and self.elapsed() >= cfg.train.time_budget_s)
                 if self.episodes >= next_eval or finished:
-                    self._evaluate()
+                    with self._timed("evaluation_s"):
+                        self._evaluate()
                     next_eval += cfg.train.eval_every
                 if self.episodes >= next_ckpt or finished:
                     self._save()
@@ -295,9 +339,12 @@ class Trainer:
         finally:
             collector.shutdown()
             bar.close()
-        summary = self._summary(self._test())
-        if not cfg.train.keep_buffer:
-            (self.run_dir / BUFFER).unlink(missing_ok=True)  # after the summary: a kill before it leaves a resumable run
+        with self._timed("evaluation_s"):
+            test = self._test()
+        summary = self._summary(test)
+        self._log_final_hparams(summary)
+        if not cfg.train.keep_buffer:  # after the summary: a kill before it leaves a resumable run
+            self.folder.remove_stale(keep=None)
         return summary
 
     def _summary(self, test: dict[str, Any]) -> dict[str, Any]:
@@ -313,11 +360,27 @@ class Trainer:
             "eval_best_episode": test["best_episode"],
             "validation_last": self.last_eval,
             "time_to_success_s": self.first_success,
+            "total_frames": self.frames,
+            "time_s": dict(self.timers),
             "checkpoint": str(self.checkpoint_path),
+            "logs": str(self.run_dir / self.cfg.logger),
             "tensorboard": str(self.run_dir / "tensorboard"),
         }
         save_json(self.run_dir / SUMMARY, summary)
         return summary
+
+    def _log_final_hparams(self, summary: dict[str, Any]) -> None:
+        """The settings with the final test metrics, one HParams session per finished budget
+        (``tensorboard/hparams-<episodes>``); the CSV logger got the settings at the start."""
+        if self.cfg.logger != "tensorboard":
+            return
+        metrics = {}
+        for tag, (key, sub) in HPARAM_METRICS.items():
+            value = summary.get(key)
+            value = value.get(sub) if isinstance(value, dict) else value
+            if isinstance(value, (int, float)) and math.isfinite(value):
+                metrics[tag] = float(value)
+        self.logger.experiment.add_hparams(flat_hparams(self.cfg), metrics, run_name=f"hparams-{self.episodes}")
 
 
 def _mean(values) -> float:
@@ -334,22 +397,23 @@ def _std(values) -> float:
 
 
 def finished_summary(cfg: DictConfig) -> dict[str, Any] | None:
-    """The summary of a run folder that already completed this budget, else ``None``.
+    """The summary of a run folder that already completed this budget with this config, else ``None``.
 
-    Rerunning a sweep then skips finished runs instead of failing on their checkpoints.
+    Rerunning a sweep then skips finished runs instead of failing on their checkpoints;
+    a folder holding another config raises :class:`ConfigError` naming the keys that differ.
     """
-    path = Path(cfg.run_dir) / SUMMARY
-    if cfg.train.overwrite or not path.is_file():
-        return None
-    summary = json.loads(path.read_text())
-    return summary if summary.get("episodes", 0) >= cfg.train.episodes else None
+    return RunFolder(cfg.run_dir, overwrite=cfg.train.overwrite).finished(cfg)
 
 
 def prepare(cfg: DictConfig) -> Trainer | dict[str, Any]:
-    """Validate and build one training job, or the summary of the finished run it repeats."""
+    """Validate and build one training job, or the summary of the finished run it repeats.
+
+    Nothing is written to the run folder unless every check passed.
+    """
     validate(cfg)
-    done = finished_summary(cfg)
-    return done if done is not None else Trainer(cfg)
+    folder = RunFolder(cfg.run_dir, overwrite=cfg.train.overwrite)
+    done = folder.check(cfg)
+    return done if done is not None else Trainer(cfg, folder)
 
 
 def train(cfg: DictConfig) -> dict[str, Any]:
@@ -363,7 +427,8 @@ def main(cfg: DictConfig) -> dict[str, Any]:
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     try:
         trainer = prepare(cfg)
-    except (ConfigError, ValueError, FileNotFoundError) as err:
+    except (ConfigError, ValueError, FileNotFoundError, RuntimeError, OSError) as err:
+        remove_if_empty(cfg.run_dir, stop=Path.cwd())  # Hydra made the folder before validation
         print(f"code-train: error: {err}", file=sys.stderr)
         sys.exit(2)
     if isinstance(trainer, dict):
@@ -379,8 +444,9 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         f"test success {ev.get('success_rate', float('nan')):.2%}, collisions {ev.get('collision_rate', float('nan')):.2%} "
         f"(actor chosen on validation seeds at episode {summary['eval_best_episode']}; last actor: "
         f"{summary['eval_last'].get('success_rate', float('nan')):.2%} success)\n"
-        f"  TensorBoard: tensorboard --logdir {summary['tensorboard']}\n"
-        f"  checkpoint:  {summary['checkpoint']}\n"
+        + (f"  TensorBoard: tensorboard --logdir {summary['tensorboard']}\n" if cfg.logger == "tensorboard"
+           else f"  CSV logs:    {summary['logs']}/scalars\n")
+        + f"  checkpoint:  {summary['checkpoint']}\n"
         f"  summary:     {Path(trainer.run_dir) / SUMMARY}"
     )
     return summary

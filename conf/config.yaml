@@ -4,11 +4,13 @@ defaults:
   - env: 2u1o
   - objective: mission   # mission | paper (conf/objective/)
   - algo: code
+  - override hydra/job_logging: delayed  # the log file only appears once something is logged
   - _self_
 
 reward: ave          # ave | min (the paper's r_ave and r_min)
 seed: 0
 device: cpu          # cpu | cuda | cuda:N
+logger: tensorboard  # tensorboard (run_dir/tensorboard) | csv (run_dir/csv/scalars/*.csv)
 run_dir: ${hydra:runtime.output_dir}
 
 hydra:
@@ -18,6 +20,12 @@ hydra:
     dir: runs/${env.name}-${reward}/${algo.name}/seed${seed}
   sweep:
     dir: runs/multirun
-    subdir: ${env.name}-${reward}/${algo.name}/seed${seed}
+    # seed<seed>-<hash>: the hash (code_torchrl.config.config_hash) covers every key except
+    # the budget ones (train.episodes, train.resume, ...), so each configuration of a sweep
+    # gets its own folder and a longer budget finds the same one
+    subdir: ${env.name}-${reward}/${algo.name}/seed${seed}-${code_config_hash:}
   job:
     chdir: false
+  # nothing is written before the command is validated: code-train saves config.yaml itself,
+  # and train.log is only opened when something is logged
+  output_subdir: null

@@ -4,6 +4,7 @@ defaults:
   - eval_schema
   - env: 3u2o
   - objective: mission   # the rewards of the episodes reported (conf/objective/)
+  - override hydra/job_logging: delayed  # the log file only appears once something is logged
   - _self_
 
 # planner names (e2coop | orca | apf | straight | random) or code-train checkpoint paths
@@ -30,3 +31,20 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+  help:
+    app_name: code-eval
+    template: |
+      ${hydra.help.header}
+      == Configuration groups ==
+      Compose your configuration from those groups (group=option)
+
+      env: ${code_group_options:env}
+
+      == Config ==
+      Override anything in the config (foo.bar=value)
+
+      $CONFIG
+
+      ${hydra.help.footer}
+  # nothing is written before the request is checked (results.json records the config)
+  output_subdir: null

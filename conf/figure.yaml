@@ -1,5 +1,5 @@
 # Trajectory figure (paper Fig. 6): one seeded scenario, policies side by side.
-# Run: python -m code_torchrl.figures. Schema: code_torchrl/evaluate.py (FigureConfig).
+# Run: code-figure (or python -m code_torchrl.figures). Schema: code_torchrl/evaluate.py (FigureConfig).
 defaults:
   - figure_schema
   - env: 3u2o
@@ -24,3 +24,18 @@ hydra:
     dir: runs/figures/${env.name}-seed${seed}
   job:
     chdir: false
+  help:
+    app_name: code-figure
+    template: |
+      ${hydra.help.header}
+      == Configuration groups ==
+      Compose your configuration from those groups (group=option)
+
+      env: ${code_group_options:env}
+
+      == Config ==
+      Override anything in the config (foo.bar=value)
+
+      $CONFIG
+
+      ${hydra.help.footer}

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-from .common import EpisodeLoss, check_loss_args, td_target
+from .common import EpisodeLoss, agent_features, check_loss_args, td_target
 
 __all__ = ["AgentQLoss"]
 
@@ -50,12 +50,19 @@ class AgentQLoss(EpisodeLoss):
     Keyword Args:
         n_agents, gamma, action_penalty, value_loss (``"l2"`` | ``"smooth_l1"``),
         separate_losses: as in :class:`~code_torchrl.losses.CoDeLoss`.
+        agent_rewards: with ``mixer=None`` (independent learners), regress each ``Q_i`` on
+            agent ``i``'s own reward ``r_{t,i}`` (data ``[E, T, n, 1]``) instead of the team
+            reward (the mean of the agents' rewards, the default). VDN's sum of ``Q_i``
+            regresses on the team reward, so it has no per-agent variant.
 
     Output keys: ``loss_actor``, ``loss_value`` and detached diagnostics ``q_tot`` (mean
     ``sum_i Q_i``), ``q_agent`` (mean ``Q_i``), ``td_error`` (mean ``|TD error|``).
     """
 
     out_keys = ["loss_actor", "loss_value", "q_tot", "q_agent", "td_error"]
+    critic_signature = "critic(observation [*, n, D], action [*, n]) -> [*, n]"
+    td_critic_input = ("[*, n, D + d]: each agent's own observation and action; its [*, n, 1] output is Q_i, so a "
+                       "decentralised MultiAgentMLP(D + d, 1, n, centralized=False) fits (any action dimension d)")
     #: per-agent critics see no global state
     uses_state = False
 
@@ -70,9 +77,13 @@ class AgentQLoss(EpisodeLoss):
         action_penalty: float = 1e-3,
         value_loss: str = "l2",
         separate_losses: bool = False,
+        agent_rewards: bool = False,
     ):
         if mixer not in _MIXERS:
             raise ValueError(f"mixer={mixer!r} is invalid; allowed: 'vdn' or None")
+        if agent_rewards and mixer is not None:
+            raise ValueError(f"agent_rewards=True is invalid with mixer={mixer!r} (its sum of Q_i regresses on the team "
+                             "reward); allowed: mixer=None, independent learners")
         check_loss_args(n_agents=n_agents, gamma=gamma, action_penalty=action_penalty, value_loss=value_loss)
         super().__init__()
         self.n_agents = n_agents
@@ -80,20 +91,29 @@ class AgentQLoss(EpisodeLoss):
         self.gamma = float(gamma)
         self.action_penalty = float(action_penalty)
         self.value_loss_type = value_loss
+        self.agent_rewards = bool(agent_rewards)
         self._init_actor_critic(actor, critic, separate_losses)
 
-    def agent_values(self, params, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """``Q_i(o_i, a_i)`` ``[*, n]`` for ``observation [*, n, *obs_shape]`` and ``action [*, n]``."""
+    def agent_values(self, params, observation: torch.Tensor, action: torch.Tensor, vector: bool = False) -> torch.Tensor:
+        """``Q_i(o_i, a_i)`` ``[*, n]`` for ``observation [*, n, *obs_shape]`` and ``action [*, n]``
+        (``[*, n, d]`` with ``vector``, for a ``TensorDictModule`` critic)."""
+        if self.td_critic:
+            act = action if vector else action.unsqueeze(-1)
+            obs = observation.reshape(*act.shape[:-1], -1)
+            with params.to_module(self.value_network, preserve_module_state=False):
+                return self._call_td_critic(agent_features(obs, act)).squeeze(-1)
         obs = observation.reshape(*action.shape, -1)
         return self._call_critic(params, obs, action)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        batch, loc, next_loc = self.compact_with_actor(self.checked_batch(tensordict))  # [N] valid steps
+        # [N] valid steps; a TensorDictModule critic takes actions of any dimension d
+        batch, loc, next_loc = self.compact_with_actor(self.checked_batch(tensordict, scalar_actions=not self.td_critic))
 
-        q = self.agent_values(self.value_network_params, batch.observation, batch.action)  # [N, n]
+        vec = batch.vector_actions
+        q = self.agent_values(self.value_network_params, batch.observation, batch.action, vec)  # [N, n]
         with torch.no_grad():
-            q_next = self.agent_values(self.target_value_network_params, batch.next_observation, next_loc)
-        q_pi = self.agent_values(self._cached_detached_value_params, batch.observation, loc)
+            q_next = self.agent_values(self.target_value_network_params, batch.next_observation, next_loc, vec)
+        q_pi = self.agent_values(self._cached_detached_value_params, batch.observation, loc, vec)
 
         if self.mixer == "vdn":
             pred = q.sum(-1)
@@ -101,7 +121,13 @@ class AgentQLoss(EpisodeLoss):
             loss_actor = -q_pi.sum(-1).mean()
         else:
             pred = q
-            y = td_target(batch.reward.unsqueeze(-1), batch.terminated.unsqueeze(-1), q_next, self.gamma)
+            reward = batch.reward.unsqueeze(-1)
+            if self.agent_rewards:
+                if batch.agent_reward is None or batch.agent_reward.shape[-1] != self.n_agents:
+                    raise ValueError(f"agent_rewards=True needs one reward per agent [E, T, n={self.n_agents}, 1] under "
+                                     f"('next', {self.tensor_keys.reward!r}); the batch has one per step")
+                reward = batch.agent_reward
+            y = td_target(reward, batch.terminated.unsqueeze(-1), q_next, self.gamma)
             loss_actor = -q_pi.mean()
         if self.value_loss_type == "l2":
             err = (pred - y).pow(2)

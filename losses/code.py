@@ -15,6 +15,7 @@ from .common import (
     ActionSampler,
     EpisodeBatch,
     EpisodeLoss,
+    agent_features,
     check_loss_args,
     coalition_counterfactuals,
     default_action_variants,
@@ -153,6 +154,10 @@ class CoDeLoss(EpisodeLoss):
     target_value_network_params: TensorDictParams
 
     out_keys = ["loss_actor", "loss_value", "q_tot", "baseline", "advantage_mean", "advantage_std", "td_error"]
+    critic_signature = "critic(state, joint_obs, joint_action, action_mask) -> [*, 1]"
+    td_critic_input = ("[*, n, D + d + 1 (+ S with use_state)]: each agent's observation, its action (zero where "
+                       "masked), its mask bit (and the state); Q is the mean of its [*, n, 1] output over the agents, "
+                       "so a centralised MultiAgentMLP(D + d + 1, 1, n, centralized=True) fits")
 
     def __init__(
         self,
@@ -231,6 +236,7 @@ class CoDeLoss(EpisodeLoss):
         self.register_buffer("forward_calls", torch.zeros((), dtype=torch.long))
         self._register_load_state_dict_pre_hook(_default_forward_calls)
 
+        self.check_critic(critic)
         self.convert_to_functional(actor, "actor_network", create_target_params=self.use_target_actor)
         policy_params = list(actor.parameters()) if separate_losses else None
         self.convert_to_functional(
@@ -246,6 +252,15 @@ class CoDeLoss(EpisodeLoss):
     def _critic(self, params, state, obs, action, mask=None, every_member: bool = False) -> torch.Tensor:
         """Critic with the given parameters: ``[*]``, or ``[*, k]`` for all ``k`` ensemble members."""
         with params.to_module(self.value_network, preserve_module_state=False):
+            if self.td_critic:
+                n = self.n_agents
+                vector = action.ndim == obs.ndim + 1  # [*, n, d]; scalar actions are [*, n]
+                act = action if vector else action.unsqueeze(-1)
+                if mask is None:
+                    mask = act.new_ones(act.shape[:-1])
+                features = agent_features(obs.reshape(*obs.shape[:-1], n, -1), act, mask, state)
+                q = self._call_td_critic(features).mean(-2)
+                return q if every_member else q.squeeze(-1)
             if self.n_critics == 1:
                 q = self.value_network(state, obs, action, mask)
                 return q if every_member else q.squeeze(-1)

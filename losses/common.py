@@ -41,6 +41,7 @@ __all__ = [
     "td_target",
     "td_lambda_targets",
     "pad_valid",
+    "agent_features",
     "joint_observation",
     "replace_agent_actions",
     "default_action_variants",
@@ -181,6 +182,29 @@ def td_lambda_targets(
     return out
 
 
+def agent_features(
+    observation: torch.Tensor,
+    action: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    state: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """One row per agent for a per-agent critic module (e.g. TorchRL's ``MultiAgentMLP``).
+
+    ``observation [*, n, D]``, ``action [*, n, d]``, optional ``mask [*, n]`` (a masked
+    agent's action is zeroed and its mask bit 0) and ``state [*, S]``, broadcast over the
+    leading dims -> ``[*, n, D + d (+ 1 with mask) (+ S with state)]``.
+    """
+    n = observation.shape[-2]
+    parts = [observation, action]
+    if mask is not None:
+        mask = mask.to(action.dtype).unsqueeze(-1)
+        parts = [observation, action * mask, mask]
+    if state is not None:
+        parts.append(state.unsqueeze(-2).expand(*state.shape[:-1], n, state.shape[-1]))
+    lead = torch.broadcast_shapes(*(x.shape[:-2] for x in parts))
+    return torch.cat([x.expand(*lead, n, x.shape[-1]) for x in parts], -1)
+
+
 def pad_valid(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Inverse of :meth:`EpisodeBatch.valid`: ``[N, ...]`` -> ``[E, T, ...]``, zeros at padding."""
     out = values.new_zeros(*mask.shape, *values.shape[1:])
@@ -279,7 +303,8 @@ class EpisodeBatch:
     ``observation``/``next_observation`` ``[E, T, n, *obs_shape]``; ``action`` ``[E, T, n]``
     (one scalar per agent) or ``[E, T, n, d]`` (``d > 1`` components per agent, see
     :attr:`vector_actions`); ``reward`` (team), ``terminated``, ``mask`` ``[E, T]``;
-    ``state``/``next_state`` ``[E, T, S]`` or ``None``.
+    ``state``/``next_state`` ``[E, T, S]`` or ``None``; ``agent_reward`` ``[E, T, n]`` when
+    the data has one reward per agent (``reward`` is then their mean), else ``None``.
     """
 
     observation: torch.Tensor
@@ -290,6 +315,7 @@ class EpisodeBatch:
     mask: torch.Tensor
     state: torch.Tensor | None
     next_state: torch.Tensor | None
+    agent_reward: torch.Tensor | None = None
 
     @property
     def n_agents(self) -> int:
@@ -332,6 +358,7 @@ class EpisodeBatch:
             mask=torch.ones(int(self.mask.sum()), dtype=torch.bool, device=self.mask.device),
             state=pick(self.state),
             next_state=pick(self.next_state),
+            agent_reward=pick(self.agent_reward),
         )
 
 
@@ -377,7 +404,11 @@ class EpisodeLoss(LossModule):
             done: read under ``"next"``; only informative (``mask`` and ``terminated`` decide).
             terminated: read under ``"next"``, ``[E, T, 1]``; stops bootstrapping.
             mask: valid steps ``[E, T]``; if absent every step is valid.
-            is_init: ``[E, T, 1]`` first step of an episode; passed to the actor.
+            is_init: ``[E, T, 1]`` first step of an episode; only checked (one episode per row).
+
+        ``mask`` and ``is_init`` are optional: ``set_keys(mask=None, is_init=None)`` declares
+        data without them (they then leave :attr:`in_keys`); for the other keys ``None``
+        restores the default, as in TorchRL.
         """
 
         observation: NestedKey = ("agents", "observation")
@@ -403,28 +434,45 @@ class EpisodeLoss(LossModule):
     target_value_network_params: TensorDictParams
     #: whether this loss reads ``state`` / ``("next", state)``
     uses_state: bool = True
+    #: whether a flat ``[B]`` batch is taken as ``B`` one-step episodes (not for TD(lambda) over episodes)
+    accepts_transitions: bool = True
 
     def __init__(self):
         super().__init__()
         self._in_keys = None
 
     # ------------------------------------------------------------------ keys
+    OPTIONAL_KEYS = ("mask", "is_init")
+
+    def set_keys(self, **kwargs) -> None:
+        """TorchRL's ``set_keys``; ``None`` for an optional key (``mask``, ``is_init``) means "not in the data"."""
+        absent = [name for name in self.OPTIONAL_KEYS if name in kwargs and kwargs[name] is None]
+        super().set_keys(**{name: key for name, key in kwargs.items() if name not in absent})
+        for name in absent:
+            setattr(self.tensor_keys, name, None)
+        self._in_keys = None
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._in_keys = None
 
     @property
     def in_keys(self):
+        """The keys this loss reads, so ``td.select(*loss.in_keys)`` keeps everything it needs.
+
+        ``done`` is never read (``terminated`` and ``mask`` decide). The optional ``mask``
+        and ``is_init`` are listed unless set to ``None`` (``loss.set_keys(mask=None)`` for
+        data without padding, e.g. flat ``[B]`` transitions: every step is then valid).
+        """
         if self._in_keys is None:
             k = self.tensor_keys
             keys = [k.observation, k.action, k.mask, k.is_init,
                     ("next", *self._tuple(k.observation)),
                     ("next", *self._tuple(k.reward)),
-                    ("next", *self._tuple(k.terminated)),
-                    ("next", *self._tuple(k.done))]
+                    ("next", *self._tuple(k.terminated))]
             if self.uses_state:
                 keys += [k.state, ("next", *self._tuple(k.state))]
             keys += list(self._extra_in_keys())
-            self._in_keys = [unravel_key(key) for key in keys]
+            self._in_keys = [unravel_key(key) for key in keys if key is not None]
         return self._in_keys
 
     @in_keys.setter
@@ -447,8 +495,10 @@ class EpisodeLoss(LossModule):
         """
         if value_type not in (None, ValueEstimators.TD0):
             raise NotImplementedError(
-                f"value_type={value_type!r} is not supported by {type(self).__name__}; "
-                "only ValueEstimators.TD0 (built in) is available"
+                f"value_type={value_type!r} is not supported by {type(self).__name__}; allowed: ValueEstimators.TD0 "
+                "(built in). Why: the TD target needs the next joint action of the recurrent actor rolled out over "
+                "the padded episode and a critic of the joint action, which TorchRL's value estimators (a value "
+                "network on per-step inputs) cannot provide; ComaLoss builds TD(lambda) targets itself (td_lambda=)"
             )
         unknown = set(hyperparams) - {"gamma", "device"}
         if unknown:
@@ -465,23 +515,37 @@ class EpisodeLoss(LossModule):
         return _zero_padding(tensordict.get(key), mask)
 
     def episode_mask(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The valid-step mask ``[E, T]`` (all true if the batch has none)."""
+        """The valid-step mask ``[E, T]`` (all true if the batch has none or the mask key is ``None``)."""
         E, T = tensordict.batch_size
-        mask = tensordict.get(self.tensor_keys.mask, None)
+        mask = None if self.tensor_keys.mask is None else tensordict.get(self.tensor_keys.mask, None)
         if mask is None:
             return torch.ones(E, T, dtype=torch.bool, device=tensordict.device)
         return mask.to(torch.bool).reshape(E, T)
 
     def episode_batch(self, tensordict: TensorDictBase) -> EpisodeBatch:
-        """Extracts the tensors of a ``[E, T]`` episode batch, padding set to zero."""
+        """Extracts the tensors of a ``[E, T]`` episode batch, padding set to zero.
+
+        A flat ``[B]`` batch of transitions (what a plain ``ReplayBuffer.sample()`` gives)
+        is taken as ``B`` one-step episodes ``[B, 1]``: exact for feed-forward actors; a
+        recurrent actor then starts each transition from its initial state.
+
+        ``("next", terminated)`` may be ``[E, T, 1]`` (the team's) or per agent
+        ``[E, T, n, 1]`` (TorchRL's multi-agent layout): a step is terminal when every agent
+        is terminated. The reward may be per agent ``[E, T, n, 1]``: these losses learn one
+        team value, so per-agent rewards are averaged into the team reward (the swarm and
+        VMAS's shared-reward scenarios give every agent the same value).
+        """
+        if tensordict.batch_dims == 1 and self.accepts_transitions:
+            tensordict = tensordict.unsqueeze(1)
         if tensordict.batch_dims != 2:
+            allowed = "[E, T] or flat transitions [B]" if self.accepts_transitions else "[E, T] of whole episodes"
             raise ValueError(
-                f"{type(self).__name__} expects an episode batch [E, T]; got batch_size {tuple(tensordict.batch_size)}"
+                f"{type(self).__name__} expects an episode batch {allowed}; got batch_size {tuple(tensordict.batch_size)}"
             )
         k = self.tensor_keys
         E, T = tensordict.batch_size
         mask = self.episode_mask(tensordict)
-        is_init = tensordict.get(k.is_init, None)
+        is_init = None if k.is_init is None else tensordict.get(k.is_init, None)
         if is_init is not None:
             later = is_init.to(torch.bool).reshape(E, T, -1)[:, 1:].any(-1) & mask[:, 1:]
             if bool(later.any()):
@@ -498,9 +562,10 @@ class EpisodeLoss(LossModule):
             action = action.squeeze(-1)
         elif action.ndim not in (3, 4):
             raise ValueError(f"'{k.action}' of shape {tuple(action.shape)} is not [E, T, n] or [E, T, n, d]")
-        reward = get(k.reward, nxt=True)
-        reward = reward.reshape(E, T, -1).mean(-1)  # team reward: identical for all agents
-        terminated = tensordict.get(("next", *self._tuple(k.terminated))).reshape(E, T) & mask
+        reward = get(k.reward, nxt=True).reshape(E, T, -1)
+        agent_reward = reward if reward.shape[-1] > 1 else None
+        reward = reward.mean(-1)  # team reward: identical for all agents in the swarm
+        terminated = tensordict.get(("next", *self._tuple(k.terminated))).reshape(E, T, -1).all(-1) & mask
         state = next_state = None
         if self.uses_state:
             state, next_state = get(k.state), get(k.state, nxt=True)
@@ -513,6 +578,7 @@ class EpisodeLoss(LossModule):
             mask=mask,
             state=state,
             next_state=next_state,
+            agent_reward=agent_reward,
         )
 
     # ----------------------------------------------------------------- actor
@@ -573,12 +639,56 @@ class EpisodeLoss(LossModule):
         is_init = torch.zeros(E, T1, 1, dtype=torch.bool, device=obs.device)
         is_init[:, 0] = True
         k = self.tensor_keys
-        td = TensorDict({k.observation: obs, k.is_init: is_init}, batch_size=[E, T1], device=obs.device)
+        init_key = k.is_init if k.is_init is not None else self.default_keys.is_init  # the actor still needs one
+        td = TensorDict({k.observation: obs, init_key: is_init}, batch_size=[E, T1], device=obs.device)
         with set_recurrent_mode(True), params.to_module(self.actor_network, preserve_module_state=False):
             td = self.actor_network(td)
         return td.get(out_key)
 
     # ---------------------------------------------------------- actor + critic
+    #: how the loss calls an ``nn.Module`` critic (named in the error for a critic it cannot call)
+    critic_signature: str = "the tensor signature in the loss's docstring"
+    #: what a ``TensorDictModule`` critic receives under its one in_key; ``None``: not supported
+    td_critic_input: str | None = None
+    #: whether the critic is a ``TensorDictModule`` (set by :meth:`check_critic`)
+    td_critic: bool = False
+
+    def check_critic(self, critic: nn.Module) -> None:
+        """Accept an ``nn.Module`` critic called with tensors, or (where the loss supports it)
+        a ``TensorDictModule`` with one in_key and one out_key, TorchRL's convention: e.g.
+        ``TensorDictModule(MultiAgentMLP(...), in_keys=["critic_in"], out_keys=["q"])``.
+
+        The loss builds the critic's inputs itself (counterfactual and coalition joint
+        actions have extra leading dimensions ``[*, n, J, K, ...]`` no tensordict of the data
+        holds), so a ``TensorDictModule`` critic gets them as one per-agent tensor
+        ``[*, n, F]`` (see ``td_critic_input``) and writes ``[*, n, 1]``.
+        """
+        from tensordict.nn import TensorDictModuleBase
+
+        self.td_critic = isinstance(critic, TensorDictModuleBase)
+        if not self.td_critic:
+            return
+        if self.td_critic_input is None:
+            inner = getattr(critic, "module", None)
+            hint = f" (its inner module, {type(inner).__name__}, may be passed if it has that signature)" if inner is not None else ""
+            raise TypeError(
+                f"{type(self).__name__}: the critic is a TensorDictModule ({type(critic).__name__}); allowed: an "
+                f"nn.Module called with tensors, {self.critic_signature}{hint}"
+            )
+        if len(critic.in_keys) != 1 or len(critic.out_keys) < 1:
+            raise TypeError(
+                f"{type(self).__name__}: a TensorDictModule critic needs exactly one in_key (it receives "
+                f"{self.td_critic_input}) and an out_key for [*, n, 1]; got in_keys={list(critic.in_keys)}, "
+                f"out_keys={list(critic.out_keys)}"
+            )
+
+    def _call_td_critic(self, features: torch.Tensor) -> torch.Tensor:
+        """A ``TensorDictModule`` critic on per-agent features ``[*, n, F]`` -> ``[*, n, 1]``
+        (call inside ``params.to_module(self.value_network)``)."""
+        module = self.value_network
+        td = TensorDict({module.in_keys[0]: features}, batch_size=[], device=features.device)
+        return module(td).get(module.out_keys[0])
+
     def _init_actor_critic(self, actor: nn.Module, critic: nn.Module, separate_losses: bool = False) -> None:
         """Registers ``actor_network`` (no target) and ``value_network`` with target parameters.
 
@@ -586,6 +696,7 @@ class EpisodeLoss(LossModule):
         critic. With ``separate_losses`` parameters shared by both are trained by the
         actor loss only.
         """
+        self.check_critic(critic)
         self.convert_to_functional(actor, "actor_network", create_target_params=False)
         policy_params = list(actor.parameters()) if separate_losses else None
         self.convert_to_functional(critic, "value_network", create_target_params=True, compare_against=policy_params)

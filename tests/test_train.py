@@ -67,8 +67,8 @@ def test_finished_run_drops_its_buffer_only_when_asked(tmp_path, caplog):
     kept, dropped = tmp_path / "kept", tmp_path / "dropped"
     train(make_cfg(kept, "train.episodes=24"))
     train(make_cfg(dropped, "train.episodes=24", "train.keep_buffer=false"))
-    assert (kept / "buffer.pt").is_file()
-    assert not (dropped / "buffer.pt").exists() and (dropped / "checkpoint.pt").is_file()
+    assert [p.name for p in kept.glob("buffer*.pt")] == ["buffer-000000024.pt"]
+    assert not list(dropped.glob("buffer*.pt")) and (dropped / "checkpoint.pt").is_file()
     with caplog.at_level("WARNING"):
         extended = train(make_cfg(dropped, "train.episodes=48", "train.resume=true"))
     assert extended["episodes"] >= 48 and "empty replay buffer" in caplog.text
@@ -77,7 +77,41 @@ def test_finished_run_drops_its_buffer_only_when_asked(tmp_path, caplog):
 def test_existing_run_folder_is_not_overwritten_silently(tmp_path):
     train(make_cfg(tmp_path, "train.episodes=8", "train.warmup_episodes=100"))
     with pytest.raises(ValueError, match="train.resume=true"):
+        Trainer(make_cfg(tmp_path, "train.warmup_episodes=100"))
+    with pytest.raises(ValueError, match=r"another config \(train.warmup_episodes: 100 -> 8\)"):
         Trainer(make_cfg(tmp_path))
+
+
+def test_run_is_exactly_the_episodes_asked_for(tmp_path):
+    summary = train(make_cfg(tmp_path, "train.episodes=12", "train.eval_every=12", "train.checkpoint_every=12"))
+    assert summary["episodes"] == 12  # num_envs is 8: the second batch gives only 4 of its episodes
+    assert [step for step, _ in tb_scalars(tmp_path, "train/episode_reward")] == list(range(12))
+    assert load_checkpoint(tmp_path / "buffer-000000012.pt")["buffer"]["filled"] == 12
+
+
+def test_frames_timers_and_final_test_metrics_in_the_hparams(tmp_path):
+    summary = train(make_cfg(tmp_path, "train.episodes=16", "train.eval_every=16"))
+    steps = [value for _, value in tb_scalars(tmp_path, "train/steps")]
+    frames = tb_scalars(tmp_path, "counters/total_frames")
+    assert [step for step, _ in frames] == [8, 16] and frames[-1][1] == sum(steps) == summary["total_frames"]
+    for timer in ("collection_s", "update_s", "evaluation_s"):
+        values = [value for _, value in tb_scalars(tmp_path, f"time/{timer}")]
+        assert values == sorted(values) and summary["time_s"][timer] >= values[-1] - 1e-4 and values[0] >= 0  # float32 events
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    session = EventAccumulator(str(tmp_path / "tensorboard" / "hparams-16"))
+    session.Reload()
+    assert session.Scalars("hparams/test_success_rate")[0].value == pytest.approx(summary["eval"]["success_rate"])
+    assert "_hparams_/session_start_info" in session.PluginTagToContent("hparams")  # the HParams view's session
+
+
+def test_csv_logger_writes_the_same_scalars(tmp_path):
+    summary = train(make_cfg(tmp_path, "logger=csv", "train.episodes=16", "train.eval_every=16"))
+    scalars = tmp_path / "csv" / "scalars"
+    rows = (scalars / "train" / "episode_reward.csv").read_text().splitlines()
+    assert [int(row.split(",")[0]) for row in rows] == list(range(16))
+    assert (scalars / "counters" / "total_frames.csv").read_text().splitlines()[-1] == f"16,{float(summary['total_frames'])}"
+    assert (scalars / "eval" / "success_rate.csv").is_file() and not (tmp_path / "tensorboard").exists()
 
 
 def test_same_seed_same_learning_curve(tmp_path):
@@ -95,6 +129,9 @@ def test_same_seed_same_learning_curve(tmp_path):
         ("algo.actor_update=sgd", "algo.actor_update='sgd' is invalid"),
         ("env.d_obs=-1", "d_obs=-1.0 is invalid"),
         ("algo.gamma=1.5", "algo.gamma=1.5 is invalid"),
+        ("logger=wandb", "logger='wandb' is invalid; allowed: tensorboard | csv"),
+        pytest.param("device=cuda", "device='cuda' is invalid; allowed: cpu (torch.cuda.is_available() is False",
+                     marks=pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is there")),
     ],
 )
 def test_bad_values_fail_in_one_line_before_work(tmp_path, override, message):
@@ -105,7 +142,7 @@ def test_bad_values_fail_in_one_line_before_work(tmp_path, override, message):
     assert proc.returncode == 2, proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and message in lines[0], proc.stderr
-    assert not (tmp_path / "checkpoint.pt").exists()
+    assert list(tmp_path.iterdir()) == []  # no config.yaml, train.log or .hydra/ either
 
 
 def test_interrupted_checkpoint_write_keeps_previous_file(tmp_path, monkeypatch):
