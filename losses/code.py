@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from torch import nn
-from torchrl.objectives.utils import _cache_values
+from torchrl.objectives.utils import ValueEstimators, _cache_values
 
 from .common import (
     ActionSampler,
@@ -242,6 +242,29 @@ class CoDeLoss(EpisodeLoss):
         self.convert_to_functional(
             critic, "value_network", create_target_params=True, compare_against=policy_params
         )
+
+    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
+        """``TD0`` (one-step targets) or ``TDLambda`` (``lmbda``): lambda-returns along the replayed
+        episode, built in the loss (see :class:`EpisodeLoss` for why not by TorchRL's estimators).
+
+        ``make_value_estimator(ValueEstimators.TDLambda, lmbda=0.8, gamma=0.95)`` is the same as
+        ``lambda_return=0.8, gamma=0.95`` at construction.
+        """
+        if value_type is ValueEstimators.TDLambda:
+            unknown = set(hyperparams) - {"gamma", "lmbda", "device"}
+            if unknown:
+                raise TypeError(f"unsupported value-estimator arguments {sorted(unknown)}; allowed: 'gamma', 'lmbda'")
+            lmbda = float(hyperparams.get("lmbda", 0.95))
+            if not 0.0 <= lmbda <= 1.0:
+                raise ValueError(f"lmbda={lmbda!r} is invalid; allowed: a float in [0, 1]")
+            self.lambda_return = lmbda
+            if "gamma" in hyperparams:
+                self.gamma = float(hyperparams["gamma"])
+            self.value_type = ValueEstimators.TDLambda
+            return self
+        super().make_value_estimator(value_type, **hyperparams)
+        self.lambda_return = 0.0
+        return self
 
     # --------------------------------------------------------------- critic
     @property

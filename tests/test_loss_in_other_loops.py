@@ -81,10 +81,17 @@ def test_tensordict_module_critics_need_one_in_key_and_are_refused_where_unsuppo
         type(make("shapley")[0])(actor, TensorDictModule(shapley_critic, in_keys=["x"], out_keys=["q"]), n_agents=3)
 
 
-def test_td_lambda_estimator_says_why_not():
+def test_td_lambda_estimator_sets_lambda_returns_and_others_say_why_not():
     loss, _, _ = make_loss(n=3)
+    assert loss.make_value_estimator(ValueEstimators.TDLambda, lmbda=0.7, gamma=0.9) is loss
+    assert (loss.lambda_return, loss.gamma) == (0.7, 0.9)
+    assert loss.make_value_estimator(ValueEstimators.TD0).lambda_return == 0.0
+    with pytest.raises(ValueError, match="lmbda=1.5 is invalid"):
+        loss.make_value_estimator(ValueEstimators.TDLambda, lmbda=1.5)
     with pytest.raises(NotImplementedError, match="allowed: ValueEstimators.TD0 .* Why: the TD target needs the next joint action"):
-        loss.make_value_estimator(ValueEstimators.TDLambda)
+        loss.make_value_estimator(ValueEstimators.GAE)
+    with pytest.raises(NotImplementedError, match="Why"):
+        VDNLoss(GRUActor(OBS, 3), AgentCritic(3, V * 8), n_agents=3).make_value_estimator(ValueEstimators.TDLambda)
 
 
 def test_iql_can_learn_from_each_agents_own_reward():
