@@ -49,8 +49,9 @@ class CoDeLoss(EpisodeLoss):
 
     Critic (paper, Eq. for the temporal loss): ``y_t = r_t + gamma (1 - terminated_t)
     Qbar(s_{t+1}, o_{t+1}, pi(o_{t+1}))`` with the *target* critic and the next joint
-    action from the current actor (detached; there is no target actor, as in the paper);
-    ``loss_value`` = masked mean of ``(Q(s_t, o_t, a_t) - y_t)^2`` (or smooth L1).
+    action from the current actor (detached), as in the paper; ``target_actor``,
+    ``target_noise``, a critic ensemble and ``lambda_return`` give TD3's and λ-return
+    targets instead (see the keyword arguments); ``loss_value`` = masked mean of ``(Q(s_t, o_t, a_t) - y_t)^2`` (or smooth L1).
 
     Baseline ``b_i`` (online critic, no gradient):
 
@@ -91,9 +92,10 @@ class CoDeLoss(EpisodeLoss):
 
     The actor loss evaluates the critic with detached parameters and the value loss uses
     only critic parameters and detached actor outputs, so neither loss writes gradients
-    into the other network. Only the critic has target parameters
-    (``target_value_network_params``), so ``torchrl.objectives.SoftUpdate(loss, tau=0.01)``
-    updates exactly the target critic.
+    into the other network. The critic has target parameters
+    (``target_value_network_params``), and the actor too with ``target_actor=True``
+    (``target_actor_network_params``); ``torchrl.objectives.SoftUpdate(loss, tau=0.01)``
+    updates exactly those.
 
     Args:
         actor: recurrent policy module (e.g. :class:`code_torchrl.models.GRUActor`) reading
