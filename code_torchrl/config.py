@@ -160,9 +160,14 @@ PRE_OPTION_VALUES: dict[str, dict[str, Any]] = {
 }
 
 
+def _pre_option_defaults() -> Any:
+    """The schema with the values a run saved before a changed default was trained with."""
+    return OmegaConf.merge(OmegaConf.structured(Config), PRE_OPTION_VALUES)
+
+
 def saved_config(saved: dict[str, Any]) -> Any:
     """A run's saved config on the schema: keys it lacks get the values it was trained with."""
-    return OmegaConf.merge(OmegaConf.structured(Config), PRE_OPTION_VALUES, saved)
+    return OmegaConf.merge(_pre_option_defaults(), saved)
 
 
 # Keys that set how long a run goes on or how it is run, not what it learns: a run folder
@@ -202,8 +207,7 @@ def comparable_saved(saved: Any) -> dict[str, Any]:
     """:func:`comparable` of a saved config, a key it lacks (a run made before the key existed)
     taken at the value the run was trained with (:func:`saved_config`): its schema default,
     or the earlier behaviour where the default has changed since (``PRE_OPTION_VALUES``)."""
-    defaults = comparable(OmegaConf.merge(OmegaConf.structured(Config), PRE_OPTION_VALUES))
-    return {**defaults, **comparable(saved)}
+    return {**comparable(_pre_option_defaults()), **comparable(saved)}
 
 
 def config_diff(saved: Any, requested: Any) -> list[str]:
