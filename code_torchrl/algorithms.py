@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import torch
+from torch import nn
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
@@ -27,10 +28,10 @@ from code_torchrl.models import (
     CentralCritic,
     ComaCritic,
     CriticEnsemble,
-    EgoFrameFeatures,
     EpsilonMixExploration,
     GRUActor,
     ShapleyCritic,
+    make_features,
     make_policy,
 )
 
@@ -86,9 +87,9 @@ class Learner:
             opt.load_state_dict(state["optimizers"][name])
 
 
-def _actor_features(cfg, obs_shape) -> EgoFrameFeatures | None:
+def _actor_features(cfg, obs_shape) -> nn.Module | None:
     """The actor's input transform chosen by ``algo.actor_features`` (shared by all actors)."""
-    return EgoFrameFeatures(obs_shape) if cfg.algo.actor_features == "ego" else None
+    return make_features(cfg.algo.actor_features, obs_shape)
 
 
 def _actor_and_exploration(cfg, env: EnvBase) -> tuple[GRUActor, EpsilonMixExploration]:
@@ -150,7 +151,7 @@ def _central_critic(cfg, env: EnvBase) -> CentralCritic | CriticEnsemble:
     obs_shape = env.observation_spec["agents", "observation"].shape[2:]
 
     def one() -> CentralCritic:
-        features = EgoFrameFeatures(obs_shape) if cfg.algo.critic_features == "ego" else None
+        features = make_features(cfg.algo.critic_features, obs_shape)
         return CentralCritic(n, obs_dim, state_dim, branch_size=cfg.algo.critic_branch,
                              hidden_size=cfg.algo.critic_hidden, features=features)
 

@@ -16,6 +16,7 @@ from omegaconf import DictConfig, OmegaConf
 
 ALGORITHMS = ("code", "naive_default", "maddpg", "vdn", "iql", "shapley", "coma")
 REWARDS = ("ave", "min")
+FEATURES = ("raw", "ego", "ego_approach")  # code_torchrl.models.FEATURES (kept here so configs load without torch)
 LOGGERS = ("tensorboard", "csv")  # TorchRL loggers that write to the run folder (the project stays wandb-free)
 
 
@@ -268,8 +269,8 @@ def validate(cfg: Any) -> None:
     _check(cfg.reward in REWARDS, "reward", cfg.reward, " | ".join(REWARDS))
     _check(cfg.algo.name in ALGORITHMS, "algo.name", cfg.algo.name, " | ".join(ALGORITHMS))
     _check(cfg.algo.baseline in ("counterfactual", "default_action"), "algo.baseline", cfg.algo.baseline, "counterfactual | default_action")
-    _check(cfg.algo.actor_features in ("raw", "ego"), "algo.actor_features", cfg.algo.actor_features, "raw | ego")
-    _check(cfg.algo.critic_features in ("raw", "ego"), "algo.critic_features", cfg.algo.critic_features, "raw | ego")
+    for key in ("actor_features", "critic_features"):
+        _check(getattr(cfg.algo, key) in FEATURES, f"algo.{key}", getattr(cfg.algo, key), " | ".join(FEATURES))
     _check(cfg.algo.actor_update in ("dpg", "stochastic"), "algo.actor_update", cfg.algo.actor_update, "dpg | stochastic")
     check_device(cfg.device)
     _check(cfg.logger in LOGGERS, "logger", cfg.logger, " | ".join(LOGGERS))

@@ -42,6 +42,9 @@ __all__ = [
     "GRUActorNet",
     "GRUActor",
     "EgoFrameFeatures",
+    "ClosestApproachFeatures",
+    "FEATURES",
+    "make_features",
     "EpsilonMixExploration",
     "CentralCritic",
     "make_policy",
@@ -146,6 +149,53 @@ class EgoFrameFeatures(nn.Module):
         to_target = rotated[..., 0, 2, :]
         dist = to_target.norm(dim=-1, keepdim=True)
         return torch.cat([rotated.flatten(-3), to_target / dist.clamp_min(1e-6), dist], -1)
+
+
+class ClosestApproachFeatures(EgoFrameFeatures):
+    """Ego-frame features plus, for every other row, where its closest approach lies.
+
+    Avoiding a moving object depends on the closest point of approach under the current
+    velocities: the time until it, ``tau* = max(0, -p.w / |w|^2)`` (``p`` the relative
+    position, ``w`` the relative velocity), and the distance then, ``|p + w tau*|``. Both
+    are products and quotients of the inputs, which a 32-unit ReLU layer approximates
+    coarsely exactly where it matters (a near miss against a hit). Positions are in
+    sensing ranges and velocities in UAV speeds, so ``tau*`` is in units of
+    ``sensing_range / uav_speed`` (clipped at ``max_tau``) and the distance in sensing
+    ranges. Rows the UAV does not sense (all zero) report the safe values
+    (``max_tau``, distance 1). Output: ``[*, V * 8 + 3 + 2 * (V - 1)]``.
+    """
+
+    def __init__(self, obs_shape: Sequence[int], max_tau: float = 2.0):
+        super().__init__(obs_shape)
+        if not max_tau > 0:
+            raise ValueError(f"max_tau={max_tau!r} is invalid; expected a positive number")
+        self.max_tau = float(max_tau)
+        self.out_dim += 2 * (self.obs_shape[0] - 1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        rel_pos = obs[..., 1:, 0, :]  # [*, V-1, 2]
+        rel_vel = obs[..., 1:, 1, :] - obs[..., :1, 1, :]
+        sensed = obs[..., 1:, :, :].flatten(-2).ne(0).any(-1)  # [*, V-1]
+        speed2 = (rel_vel * rel_vel).sum(-1)
+        closing = -(rel_pos * rel_vel).sum(-1)
+        tau = torch.where(speed2 > 1e-12, closing / speed2.clamp_min(1e-12), 0.0).clamp(0.0, self.max_tau)
+        miss = (rel_pos + rel_vel * tau[..., None]).norm(dim=-1)
+        tau = torch.where(sensed, tau, self.max_tau)
+        miss = torch.where(sensed, miss, 1.0)
+        return torch.cat([super().forward(obs), tau, miss], -1)
+
+
+#: ``algo.actor_features`` / ``algo.critic_features`` -> the per-agent input transform (``None``: the raw array)
+FEATURES = {"raw": None, "ego": EgoFrameFeatures, "ego_approach": ClosestApproachFeatures}
+
+
+def make_features(name: str, obs_shape: Sequence[int]) -> nn.Module | None:
+    """The per-agent observation transform called ``name`` (a key of :data:`FEATURES`)."""
+    try:
+        builder = FEATURES[name]
+    except KeyError:
+        raise ValueError(f"features {name!r} are not available; allowed: {' | '.join(FEATURES)}") from None
+    return None if builder is None else builder(obs_shape)
 
 
 class GRUActor(TensorDictModuleBase):

@@ -47,3 +47,43 @@ def test_arrived_uav_keeps_world_frame_and_critic_accepts_features():
     critic = CentralCritic(2, 24, 10, features=feats)
     q = critic(torch.randn(5, 1, 10), obs.flatten(-4).unsqueeze(1), torch.rand(5, 7, 2))
     assert q.shape == (5, 7, 1) and torch.isfinite(q).all()
+
+
+def test_closest_approach_of_a_head_on_object_and_of_a_passing_one():
+    from code_torchrl.models import ClosestApproachFeatures
+
+    obs = torch.zeros(1, 4, 4, 2)
+    obs[0, 0, 1] = torch.tensor([1.0, 0.0])  # ego flies east at the UAV speed
+    obs[0, 1, 0] = torch.tensor([0.6, 0.0])  # head-on, 0.6 ranges ahead, flying west at half speed
+    obs[0, 1, 1] = torch.tensor([-0.5, 0.0])
+    obs[0, 2, 0] = torch.tensor([0.3, 0.2])  # standing still, 0.2 ranges to the side
+    # row 3 is not sensed (all zero)
+    feats = ClosestApproachFeatures((4, 4, 2), max_tau=2.0)
+    out = feats(obs)
+    assert out.shape == (1, 4 * 8 + 3 + 2 * 3) == (1, feats.out_dim)
+    tau, miss = out[0, -6:-3], out[0, -3:]
+    torch.testing.assert_close(tau, torch.tensor([0.4, 0.3, 2.0]))  # 0.6 / 1.5 closing; 0.3 / 1; not sensed
+    torch.testing.assert_close(miss, torch.tensor([0.0, 0.2, 1.0]), atol=1e-6, rtol=0)
+
+
+def test_closest_approach_is_in_the_past_for_a_receding_object():
+    from code_torchrl.models import ClosestApproachFeatures
+
+    obs = torch.zeros(1, 2, 4, 2)
+    obs[0, 0, 1] = torch.tensor([1.0, 0.0])
+    obs[0, 1, 0] = torch.tensor([-0.3, 0.4])  # behind and to the side, ego flies away
+    out = ClosestApproachFeatures((2, 4, 2))(obs)
+    torch.testing.assert_close(out[0, -2:], torch.tensor([0.0, 0.5]))  # now is the closest: distance 0.5
+
+
+def test_feature_choices_of_the_config_are_the_models():
+    from code_torchrl.config import FEATURES as CONFIG_FEATURES
+    from code_torchrl.models import FEATURES, make_features
+
+    assert tuple(FEATURES) == CONFIG_FEATURES
+    try:
+        make_features("polar", (3, 4, 2))
+    except ValueError as err:
+        assert "'polar'" in str(err) and "ego_approach" in str(err)
+    else:
+        raise AssertionError("an unknown feature name was accepted")
