@@ -31,6 +31,7 @@ def test_presets_set_scenario_and_budget():
     cfg = _compose("+preset=3u2o")
     assert (cfg.env.name, cfg.env.n_uavs, cfg.env.n_obstacles, cfg.train.episodes) == ("3u2o", 3, 2, 6000)
     assert cfg.env.timeout == "terminate"  # the preset keeps the objective
+    assert cfg.algo.updates_per_episode == 2 and _compose().algo.updates_per_episode == 1
     assert _compose("+preset=2u1o").train.episodes == 3000
 
 

@@ -1,6 +1,7 @@
 # @package _global_
 # 3U2O with the budget of its reported results (docs/results.md, "The mission objective"):
 #   make train ARGS="+preset=3u2o"          # or: code-train +preset=3u2o seed=1
+# Two gradient updates per collected episode: 3U2O's learner is short of updates at one.
 defaults:
   - override /env: 3u2o
 
@@ -8,3 +9,5 @@ train:
   episodes: 6000
 exploration:
   anneal_episodes: 4000
+algo:
+  updates_per_episode: 2
