@@ -179,6 +179,7 @@ def build_code(cfg, env: EnvBase) -> Learner:
         normalize_advantage=cfg.algo.normalize_advantage and cfg.algo.actor_update == "stochastic",
         action_penalty=cfg.algo.action_penalty,
         baseline_every=cfg.algo.baseline_every if cfg.algo.actor_update == "dpg" else 1,
+        greedy_pull=cfg.algo.greedy_pull,
         **_td3_options(cfg),
     )
     return _finish(cfg, actor, exploration, loss)

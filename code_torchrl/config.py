@@ -81,6 +81,7 @@ class AlgoConfig:
     target_noise: float = 0.2
     target_noise_clip: float = 0.5
     lambda_return: float = 0.0  # critic targets: 0 = one-step TD (the paper), else lambda-returns
+    greedy_pull: float = 0.0  # dpg: pull the actor toward its best sampled action (CoDeLoss)
     # under dpg the baseline does not enter the gradient: it is computed (and logged) on every
     # k-th update only; the stochastic update computes it on every update
     baseline_every: int = 10
@@ -297,6 +298,9 @@ def validate(cfg: Any) -> None:
            "train.collector_workers", cfg.train.collector_workers, ">= 0 and dividing train.num_envs")
     _check(cfg.algo.baseline_every >= 1, "algo.baseline_every", cfg.algo.baseline_every, ">= 1")
     _check(0.0 <= cfg.algo.lambda_return <= 1.0, "algo.lambda_return", cfg.algo.lambda_return, "[0, 1]")
+    _check(cfg.algo.greedy_pull >= 0.0, "algo.greedy_pull", cfg.algo.greedy_pull, "a float >= 0")
+    _check(not cfg.algo.greedy_pull or cfg.algo.actor_update == "dpg", "algo.greedy_pull", cfg.algo.greedy_pull,
+           "0 unless algo.actor_update=dpg")
     _check(cfg.algo.target_noise >= 0, "algo.target_noise", cfg.algo.target_noise, ">= 0 (0 = no smoothing)")
     _check(cfg.algo.target_noise_clip > 0, "algo.target_noise_clip", cfg.algo.target_noise_clip, "> 0")
     _check(cfg.train.warmup_episodes >= 0, "train.warmup_episodes", cfg.train.warmup_episodes, ">= 0")

@@ -137,6 +137,12 @@ class CoDeLoss(EpisodeLoss):
             terminal rewards (as n-step returns do in D4PG/Ape-X).
         baseline_every: with ``"dpg"``, compute the baseline (a diagnostic there) on every
             ``k``-th call only; the other calls output no ``baseline`` / ``advantage_*``.
+        greedy_pull: with ``"dpg"``, also pull each ``pi(tau_i)`` toward the best of
+            ``num_samples`` uniform actions for agent ``i`` (the others' replayed actions
+            kept) wherever the critic rates it higher, weighted by how much higher
+            (coefficient; 0 = off). The deterministic gradient only follows the critic's
+            slope, which vanishes between two ways around an obstacle (turn left or
+            right); the sampled search looks beyond it.
 
     A critic with several output columns (:class:`code_torchrl.models.CriticEnsemble`,
     e.g. TD3's twin critics) is trained member by member on the target
@@ -155,7 +161,8 @@ class CoDeLoss(EpisodeLoss):
     target_actor_network_params: TensorDictParams
     target_value_network_params: TensorDictParams
 
-    out_keys = ["loss_actor", "loss_value", "q_tot", "baseline", "advantage_mean", "advantage_std", "td_error"]
+    out_keys = ["loss_actor", "loss_value", "q_tot", "baseline", "advantage_mean", "advantage_std", "td_error",
+                "greedy_gain"]
     critic_signature = "critic(state, joint_obs, joint_action, action_mask) -> [*, 1]"
     td_critic_input = ("[*, n, D + d + 1 (+ S with use_state)]: each agent's observation, its action (zero where "
                        "masked), its mask bit (and the state); Q is the mean of its [*, n, 1] output over the agents, "
@@ -185,12 +192,17 @@ class CoDeLoss(EpisodeLoss):
         target_noise_clip: float = 0.5,
         baseline_every: int = 1,
         lambda_return: float = 0.0,
+        greedy_pull: float = 0.0,
     ):
         if baseline not in _BASELINES:
             raise ValueError(f"baseline={baseline!r} is invalid; allowed: {', '.join(_BASELINES)}")
         if actor_update not in _ACTOR_UPDATES:
             raise ValueError(f"actor_update={actor_update!r} is invalid; allowed: {', '.join(_ACTOR_UPDATES)}")
         check_loss_args(n_agents=n_agents, gamma=gamma, action_penalty=action_penalty, value_loss=value_loss)
+        if not (math.isfinite(greedy_pull) and greedy_pull >= 0.0):
+            raise ValueError(f"greedy_pull={greedy_pull!r} is invalid; allowed: a float >= 0")
+        if greedy_pull and actor_update != "dpg":
+            raise ValueError(f"greedy_pull={greedy_pull!r} needs actor_update='dpg', not {actor_update!r}")
         if not isinstance(num_samples, int) or num_samples < 1:
             raise ValueError(f"num_samples={num_samples!r} is invalid; allowed: an int >= 1")
         if not sigma > 0.0:
@@ -235,6 +247,7 @@ class CoDeLoss(EpisodeLoss):
         # so that a resumed run draws the same baseline samples as an uninterrupted one.
         self.baseline_every = baseline_every
         self.lambda_return = float(lambda_return)
+        self.greedy_pull = float(greedy_pull)
         self.register_buffer("forward_calls", torch.zeros((), dtype=torch.long))
         self._register_load_state_dict_pre_hook(_default_forward_calls)
 
@@ -353,10 +366,16 @@ class CoDeLoss(EpisodeLoss):
         else:  # (dpg only) the same gradient; the diagnostics below are left out
             b = batch.action.new_zeros(batch.action.shape[: obs_j.ndim])
         loss_actor, adv = self._actor_loss(batch, obs_j, loc, q.detach(), b)
+        gain = None
+        if self.greedy_pull:
+            loss_greedy, gain = self._greedy_loss(batch, obs_j, loc, adv.detach() + b)
+            loss_actor = loss_actor + self.greedy_pull * loss_greedy
 
         mask = batch.mask
         with torch.no_grad():
             out = {"q_tot": masked_mean(q.detach(), mask), "td_error": td_abs}
+            if gain is not None:
+                out["greedy_gain"] = masked_mean(gain, mask)
             if with_baseline:
                 out.update({
                     "baseline": masked_mean(b, mask),
@@ -386,6 +405,28 @@ class CoDeLoss(EpisodeLoss):
         q = q_all[..., 0]
         td_abs = masked_mean((q - y[..., 0]).detach().abs(), batch.mask)
         return loss, q, td_abs
+
+    def _greedy_loss(self, batch: EpisodeBatch, obs_j, loc, q_actor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Gain-weighted squared distance of ``pi(tau_i)`` to agent ``i``'s best sampled action.
+
+        ``q_actor [N, n]``: ``Q`` with agent ``i``'s action from the actor (the deterministic
+        update's ``q_i``). Returns the loss and the gain ``[N, n]`` (0 where no sample beats the actor).
+        """
+        n, k, vector = self.n_agents, self.num_samples, batch.vector_actions
+        with torch.no_grad():
+            shape = (loc.shape[0], k, *loc.shape[1:])  # [N, K, n(, d)]
+            samples = self.action_sampler(torch.Size(shape), loc.device, loc.dtype)
+            joint = torch.stack([replace_agent_actions(batch.action, samples[:, j], vector=vector) for j in range(k)], 1)
+            st = None if batch.state is None else batch.state.unsqueeze(-2)
+            q = self._critic(self._cached_detached_value_params, st, obs_j.unsqueeze(-2), joint.flatten(1, 2))
+            best, index = q.unflatten(1, (k, n)).max(1)  # [N, n]
+            gain = (best - q_actor).clamp_min(0.0)
+            pick = index.view(index.shape[0], 1, n, *([1] * vector)).expand(-1, 1, *loc.shape[1:])
+            target = samples.gather(1, pick).squeeze(1)  # [N, n(, d)]
+        err = (loc - target).pow(2)
+        if vector:
+            err = err.sum(-1)
+        return masked_mean(gain * err, batch.mask), gain
 
     def _actor_loss(self, batch: EpisodeBatch, obs_j, loc, q_tot, b):
         mask = batch.mask

@@ -141,3 +141,49 @@ def test_lambda_returns_follow_each_episode():
     q = loss._critic(loss.value_network_params, c.state, c.joint_observation(), c.action)
     got = loss(batch)["loss_value"]
     torch.testing.assert_close(got, ((q - torch.tensor(want)) ** 2).mean())
+
+
+class _PeakCritic(torch.nn.Module):
+    """Q = -sum_i (a_i - 0.5)^2, blind to the state: the best action of every agent is 0.5."""
+
+    def __init__(self):
+        super().__init__()
+        self.unused = torch.nn.Linear(1, 1)  # a parameter, as a critic has
+
+    def forward(self, state, obs, action, mask=None):
+        return -(action - 0.5).pow(2).sum(-1, keepdim=True) + 0.0 * self.unused.weight.sum()
+
+
+def test_greedy_pull_moves_the_actor_to_the_best_sampled_action():
+    torch.manual_seed(0)
+    actor = GRUActor(OBS, 3)
+    loss = CoDeLoss(actor, _PeakCritic(), n_agents=3, actor_update="dpg", num_samples=200, greedy_pull=1.0)
+    batch = make_batch()
+    out = loss(batch)
+    assert float(out["greedy_gain"]) > 0.0
+    plain = CoDeLoss(actor, _PeakCritic(), n_agents=3, actor_update="dpg", num_samples=200)
+    assert "greedy_gain" not in plain(batch).keys()
+    # only the pull: minimise its loss alone and the actor's output goes to the critic's peak
+    opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=0.02)
+    for _ in range(150):
+        opt.zero_grad()
+        loss_greedy, _ = loss._greedy_loss(*_greedy_inputs(loss, batch))
+        loss_greedy.backward()
+        opt.step()
+    _, loc, _ = loss.compact_with_actor(loss.checked_batch(batch, scalar_actions=False))
+    assert float((loc.detach() - 0.5).abs().max()) < 0.1
+
+
+def _greedy_inputs(loss, batch):
+    padded = loss.checked_batch(batch, scalar_actions=False)
+    compact, loc, _ = loss.compact_with_actor(padded)
+    obs_j = compact.joint_observation()
+    variants_q = -(torch.where(torch.eye(3, dtype=torch.bool), loc.unsqueeze(-2), compact.action.unsqueeze(-2)) - 0.5
+                   ).pow(2).sum(-1)
+    return compact, obs_j, loc, variants_q.detach()
+
+
+@pytest.mark.parametrize("kw", [dict(greedy_pull=-1.0), dict(greedy_pull=1.0, actor_update="stochastic")])
+def test_bad_greedy_pull_is_a_one_line_error(kw):
+    with pytest.raises(ValueError, match="greedy_pull"):
+        _loss(**kw)
