@@ -153,7 +153,7 @@ def _central_critic(cfg, env: EnvBase) -> CentralCritic | CriticEnsemble:
     def one() -> CentralCritic:
         features = make_features(cfg.algo.critic_features, obs_shape)
         return CentralCritic(n, obs_dim, state_dim, branch_size=cfg.algo.critic_branch,
-                             hidden_size=cfg.algo.critic_hidden, features=features)
+                             hidden_size=cfg.algo.critic_hidden, features=features, depth=cfg.algo.critic_depth)
 
     return CriticEnsemble([one(), one()]) if cfg.algo.twin_critic else one()
 

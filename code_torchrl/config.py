@@ -101,6 +101,7 @@ class AlgoConfig:
     actor_features: str = "ego"
     critic_features: str = "ego"  # the same choice for each agent's part of the critic's joint observation
     critic_hidden: int = 256
+    critic_depth: int = 1  # ReLU layers after the branches of the centralised critic (the paper: 1)
     critic_branch: int = 32  # width of each input branch of the centralised critic (the paper: 32)
     # Shapley Q
     num_permutations: int = 5
@@ -298,6 +299,7 @@ def validate(cfg: Any) -> None:
            "train.collector_workers", cfg.train.collector_workers, ">= 0 and dividing train.num_envs")
     _check(cfg.algo.baseline_every >= 1, "algo.baseline_every", cfg.algo.baseline_every, ">= 1")
     _check(0.0 <= cfg.algo.lambda_return <= 1.0, "algo.lambda_return", cfg.algo.lambda_return, "[0, 1]")
+    _check(cfg.algo.critic_depth >= 1, "algo.critic_depth", cfg.algo.critic_depth, "an int >= 1")
     _check(cfg.algo.greedy_pull >= 0.0, "algo.greedy_pull", cfg.algo.greedy_pull, "a float >= 0")
     _check(not cfg.algo.greedy_pull or cfg.algo.actor_update == "dpg", "algo.greedy_pull", cfg.algo.greedy_pull,
            "0 unless algo.actor_update=dpg")

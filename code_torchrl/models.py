@@ -472,7 +472,10 @@ class CentralCritic(nn.Module):
       ``d``-component actions): a masked action is set to 0 *and* its mask bit to 0,
       because 0 is also the real action "straight ahead"; ``action_mask=None`` means
       every action is present;
-    * the branches are concatenated -> ``Linear(96, 256) + ReLU -> Linear(256, 1)``.
+    * the branches are concatenated -> ``Linear(96, 256) + ReLU -> Linear(256, 1)``;
+      ``depth = k > 1`` adds ``k - 1`` more ``Linear(256, 256) + ReLU`` layers before the
+      output (the paper's critic has one: its action and observation meet in a single
+      ReLU layer, which is where whether an action leads into an obstacle must be decided).
     * ``state_dim=None`` or ``0`` drops the state branch (``Linear(64, 256)``); ``state``
       is then ignored.
 
@@ -493,8 +496,11 @@ class CentralCritic(nn.Module):
         hidden_size: int = 256,
         features: nn.Module | None = None,
         action_dim: int = 1,
+        depth: int = 1,
     ):
         super().__init__()
+        if not isinstance(depth, int) or depth < 1:
+            raise ValueError(f"depth={depth!r} is invalid; expected an int >= 1")
         if int(n_agents) < 1 or int(obs_dim) < 1:
             raise ValueError(f"n_agents={n_agents!r}, obs_dim={obs_dim!r} are invalid; need ints >= 1")
         if not isinstance(action_dim, int) or action_dim < 1:
@@ -510,6 +516,7 @@ class CentralCritic(nn.Module):
         self.action_branch = nn.Linear((action_dim + 1) * self.n_agents, branch_size)
         n_branches = 3 if self.state_dim else 2
         self.joint = nn.Linear(n_branches * branch_size, hidden_size)
+        self.deeper = nn.ModuleList(nn.Linear(hidden_size, hidden_size) for _ in range(depth - 1))
         self.out = nn.Linear(hidden_size, 1)
         self.branch_size = branch_size
 
@@ -539,7 +546,12 @@ class CentralCritic(nn.Module):
             if state is None:
                 raise ValueError("this critic was built with a state branch: pass state [*, S]")
             embeddings.insert(0, F.relu(self.state_branch(state)))
-        return _joint_head(self.joint, self.out, embeddings, self.branch_size)
+        if not self.deeper:
+            return _joint_head(self.joint, self.out, embeddings, self.branch_size)
+        h = F.relu(_joint_of_branches(self.joint, embeddings, self.branch_size))
+        for layer in self.deeper:
+            h = F.relu(layer(h))
+        return self.out(h)
 
 
 class CriticEnsemble(nn.Module):

@@ -128,6 +128,24 @@ def test_critic_shapes_broadcast_and_concat_equivalence():
     assert not torch.allclose(critic(s[0, 0], o[0, 0], z, torch.ones(N)), critic(s[0, 0], o[0, 0], z, torch.zeros(N)))
 
 
+def test_deeper_critic_adds_hidden_layers_and_still_broadcasts():
+    S, D = 26, V * 8
+    critic = CentralCritic(N, D, S, hidden_size=16, depth=3)
+    assert len(critic.deeper) == 2 and critic.deeper[0].in_features == 16
+    s, o = torch.randn(2, 5, S), torch.randn(2, 5, N * D)
+    a, m = torch.rand(2, 5, 4, N) * 2 - 1, torch.ones(2, 5, 4, N)
+    with torch.no_grad():
+        q = critic(s.unsqueeze(-2), o.unsqueeze(-2), a, m)
+        h = torch.cat([torch.relu(critic.state_branch(s)), torch.relu(critic.obs_branch(o)),
+                       torch.relu(critic.action_branch(torch.cat([a[:, :, 1], m[:, :, 1]], -1)))], -1)
+        h = torch.relu(critic.joint(h))
+        for layer in critic.deeper:
+            h = torch.relu(layer(h))
+    torch.testing.assert_close(q[:, :, 1], critic.out(h), atol=1e-6, rtol=1e-5)
+    with pytest.raises(ValueError, match="depth=0"):
+        CentralCritic(N, D, S, depth=0)
+
+
 def test_critic_without_state():
     critic = CentralCritic(N, 8, None)
     assert critic.state_branch is None and critic.joint.in_features == 64
