@@ -1,0 +1,112 @@
+"""Does the centralised critic see a collision coming? Its Q against what the episodes paid.
+
+    python bench/critic_calibration.py runs/mission/3u2o-ave/code/seed0-<hash>/checkpoint.pt --episodes 200
+
+Flies the deterministic actor of a checkpoint of a centralised-critic learner (CoDe, Naive
+Default, MADDPG) on ``--episodes`` seeded episodes and evaluates the trained critic
+(member 0 of twin critics) on the joint actions actually flown. For the last ``--lookback``
+steps before each episode's end it reports, by how the episode ended, the critic's mean
+``Q(s, o, a)`` beside the mean discounted return that followed (the episodes end by
+termination under the mission objective, so nothing is bootstrapped). A critic that fits
+the successes but not the collisions ranks a doomed joint action as a good one, and the
+actor, which climbs the critic, has no reason to turn away: that is what the success and
+collision rates alone cannot tell apart from a weak actor.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from code_torchrl.algorithms import build_learner
+from code_torchrl.checkpoint import load_checkpoint
+from code_torchrl.config import saved_config
+from code_torchrl.models import make_policy
+from code_torchrl.train import make_env
+
+OUTCOMES = ("collision", "success", "other")  # other: timeout or an exit of the arena
+
+
+def _discounted_returns(reward: torch.Tensor, valid: torch.Tensor, gamma: float) -> torch.Tensor:
+    """``[B, T]`` returns from each valid step to the episode's end (rewards after it are ignored)."""
+    out = torch.zeros_like(reward)
+    running = torch.zeros_like(reward[:, 0])
+    for t in range(reward.shape[1] - 1, -1, -1):
+        running = torch.where(valid[:, t], reward[:, t] + gamma * running, torch.zeros_like(running))
+        out[:, t] = running
+    return out
+
+
+def calibration(checkpoint: str, episodes: int, seed: int, lookback: int) -> dict[str, list[dict[str, float]]]:
+    """Per outcome, for ``k = 0 .. lookback - 1`` steps before the end: count, mean Q, mean return."""
+    state = load_checkpoint(checkpoint, map_location="cpu")
+    cfg = saved_config(state["config"])
+    cfg.device = "cpu"
+    learner = build_learner(cfg, make_env(cfg, 1, 0))
+    learner.load_state_dict(state["learner"])
+    loss = learner.loss
+    if not hasattr(loss, "value_network_params") or cfg.algo.name not in ("code", "naive_default", "maddpg"):
+        raise ValueError(f"algo {cfg.algo.name!r} has no centralised critic Q(s, o, a); allowed: code | naive_default | maddpg")
+    env = make_env(cfg, episodes, seed, learner.actor)
+    env.set_seed(seed)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(cfg.env.max_steps, make_policy(learner.actor), break_when_any_done=False, auto_reset=True)
+        done = rollout["next", "done"].squeeze(-1)  # [B, T]
+        if not bool(done.any(-1).all()):
+            raise RuntimeError("an episode ran past the rollout; raise max_steps")
+        end = done.float().argmax(-1)  # index of each row's first done
+        steps = torch.arange(done.shape[1])
+        valid = steps[None] <= end[:, None]
+        reward = rollout["next", "agents", "reward"][..., 0, 0]  # the team reward, [B, T]
+        returns = _discounted_returns(reward, valid, float(cfg.algo.gamma))
+        n = learner.actor.n_agents
+        obs_j = rollout["agents", "observation"].reshape(*done.shape, -1)
+        action = rollout["agents", "action"].reshape(*done.shape, n)
+        st = rollout["state"] if loss.uses_state else None
+        with loss.value_network_params.to_module(loss.value_network):
+            q = loss.value_network(st, obs_j, action)[..., 0]  # member 0 of an ensemble
+        rows = torch.arange(done.shape[0])
+        final = rollout["next", "metrics"][rows, end]
+        outcome = {"collision": final["collision"], "success": final["success"]}
+        outcome["other"] = ~(outcome["collision"] | outcome["success"])
+    report: dict[str, list[dict[str, float]]] = {}
+    for name in OUTCOMES:
+        table = []
+        for k in range(lookback):
+            t = end - k
+            pick = outcome[name] & (t >= 0)
+            tt = t.clamp_min(0)[pick]
+            table.append({"k": k, "count": int(pick.sum()),
+                          "q": float(q[rows[pick], tt].mean()) if pick.any() else float("nan"),
+                          "return": float(returns[rows[pick], tt].mean()) if pick.any() else float("nan")})
+        report[name] = table
+    return report
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint")
+    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=2_000_003, help="episode seed (default: training's validation seed)")
+    parser.add_argument("--lookback", type=int, default=4, help="steps before the end of an episode that are reported")
+    args = parser.parse_args(argv)
+    if args.episodes < 1 or args.lookback < 1:
+        sys.exit(f"critic_calibration: --episodes={args.episodes} and --lookback={args.lookback} must be >= 1")
+    torch.set_num_threads(1)
+    try:
+        report = calibration(args.checkpoint, args.episodes, args.seed, args.lookback)
+    except (FileNotFoundError, ValueError) as err:
+        sys.exit(f"critic_calibration: {err}")
+    print(f"{args.checkpoint}: {args.episodes} episodes, deterministic actor, critic member 0")
+    print("| episode ended by | steps before the end | transitions | critic Q (mean) | discounted return (mean) |")
+    print("|---|---|---|---|---|")
+    for name, table in report.items():
+        for row in table:
+            if row["count"]:
+                print(f"| {name} | {row['k']} | {row['count']} | {row['q']:+.1f} | {row['return']:+.1f} |")
+
+
+if __name__ == "__main__":
+    main()
