@@ -41,11 +41,13 @@ from code_torchrl.evaluate import cpu_model  # noqa: E402
 from code_torchrl.planners import E2CoopPolicy  # noqa: E402
 from code_torchrl.planners.e2coop import VARIANTS  # noqa: E402
 
-AUTHORS_REFERENCE = {  # issue 15: the authors' code under GNU Octave 7.3, 3 runs per speed
+AUTHORS_REFERENCE = {  # issue 15: the authors' code under GNU Octave 7.3, 3 runs per speed; phases: docs/results.md
     "5–10": {"energy": "10.8 ± 1.3", "u2o": "17.9 (min 13.95)", "u2u": "32.2 (min 31.1)", "collisions": "0 / 18",
-             "reversals": "4–5", "planning_ms": "1200–1400"},
+             "reversals": "4–5", "planning_ms": "1200–1400",
+             "phases": "10.0 / 1.8 (v = 10, 1 Octave run)", "reversals_phases": "4, 4 (v = 10)"},
     "0–4": {"energy": "7.5 ± 0.4", "u2o": "17.9 (min 16.75)", "u2u": "31.8", "collisions": "0 / 15",
-            "reversals": "", "planning_ms": "1200–1400"},
+            "reversals": "5 (v = 0)", "planning_ms": "1200–1400",
+            "phases": "6.3 / 1.1 (v = 0, 1 Octave run)", "reversals_phases": "5, 5 (v = 0)"},
 }
 GROUPS = {"0–4": range(0, 5), "5–10": range(5, 11)}
 
@@ -86,9 +88,12 @@ def sign_reversals(turns: torch.Tensor, eps: float) -> int:
 @torch.no_grad()
 def run(speed: float, seed: int, variant: str, kwargs: dict, args) -> dict:
     """One run of the authors' test; its metrics."""
-    ep = E2CoopAuthorsEpisode.make(speed, formation=args.formation, uav_speed=args.uav_speed, max_steps=args.max_steps)
+    centre = None if args.centre_step < 0 else args.centre_step
+    ep = E2CoopAuthorsEpisode.make(speed, formation=args.formation, uav_speed=args.uav_speed, max_steps=args.max_steps,
+                                   centre_step=centre)
     env = ep.env
     td = ep.reset()
+    kwargs = {"centre_step": centre, **kwargs}
     planner = E2CoopPolicy(variant, particles=args.particles, iterations=args.iterations, seed=seed, **kwargs).bind(env)
     turns, per_uav_s = [], []
     # the turning of the planned arcs themselves, as the authors' UAVs fly them: at a planned
@@ -98,10 +103,12 @@ def run(speed: float, seed: int, variant: str, kwargs: dict, args) -> dict:
     step = env.uav_speed * env.dt
     ends_u2o = float((env.uav_pos - env.obs_pos).norm(dim=-1).min())  # at step ends, as the authors' code measures
     energy_at_pass = None  # the env's energy when every UAV has passed the intruder
+    steps_at_pass = None  # policy calls made until then
     for _ in range(env.max_steps):
         ep.before_step()
         if energy_at_pass is None and bool(ep.passed().all()):
             energy_at_pass = env.metric["energy"][0].clone()
+            steps_at_pass = len(turns)
         active = ~env.arrived[0]
         t0 = time.perf_counter()
         td = planner(td)
@@ -125,15 +132,20 @@ def run(speed: float, seed: int, variant: str, kwargs: dict, args) -> dict:
         if done:
             break
         td = step_mdp(td)
+    turns_t = torch.stack(turns)
+    n_pass = steps_at_pass if steps_at_pass is not None else len(turns)
     out_of_arena = not bool(metrics["success"][0]) and not bool(metrics["collision"][0]) and int(metrics["steps"][0]) < env.max_steps
     return {
         "speed": speed, "seed": seed, "energy": float(metrics["energy"][0].sum()), "arc_energy": float(arc_energy.sum()),
         "u2o": float(metrics["min_dist_u2o"][0]), "u2o_ends": ends_u2o, "u2u": float(metrics["min_dist_u2u"][0]),
         "collision": bool(metrics["collision"][0]), "success": bool(metrics["success"][0]),
         "left_arena": out_of_arena, "steps": int(metrics["steps"][0]),
-        "reversals": sign_reversals(torch.stack(turns), args.turn_eps),
-        "reversals_1deg": sign_reversals(torch.stack(turns), math.radians(1.0)),
+        "reversals": sign_reversals(turns_t, args.turn_eps),
+        "reversals_1deg": sign_reversals(turns_t, math.radians(1.0)),
         "energy_avoidance": float(energy_at_pass.sum()) if energy_at_pass is not None else float(metrics["energy"][0].sum()),
+        # the same split of the reversals: until every UAV has passed the intruder / on the way back
+        "reversals_avoidance": sign_reversals(turns_t[:n_pass], args.turn_eps), "steps_avoidance": n_pass,
+        "turns_deg": [[round(math.degrees(float(u)), 2) for u in row] for row in turns_t],
         "planning_s": per_uav_s,
     }
 
@@ -154,31 +166,36 @@ def summarise(rows: list[dict]) -> dict:
         "success": sum(r["success"] for r in rows), "reversals_min": min(rev), "reversals_max": max(rev),
         "reversals_mean": statistics.fmean(rev), "reversals_1deg_min": min(rev1), "reversals_1deg_max": max(rev1),
         "energy_avoidance_mean": statistics.fmean(r["energy_avoidance"] for r in rows),
+        "energy_return_mean": statistics.fmean(r["energy"] - r["energy_avoidance"] for r in rows),
+        "reversals_avoidance_mean": statistics.fmean(r["reversals_avoidance"] for r in rows),
+        "reversals_avoidance_max": max(r["reversals_avoidance"] for r in rows),
         "planning_ms_p50": 1e3 * statistics.median(plan) if plan else None,
         "planning_ms_mean": 1e3 * statistics.fmean(plan) if plan else None,
     }
 
 
 def table(results: dict[str, dict[str, dict]]) -> str:
-    lines = ["| v | planner | energy (rad, 3 UAVs) | until all passed the intruder | of the planned arcs (rad) | min UAV–intruder (m) | at step ends (m) | min UAV–UAV (m) | collisions | left the arena "
-             "| heading sign reversals per run (turns > 1°) | planning per avoiding UAV (ms, p50 / mean) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| v | planner | energy (rad, 3 UAVs) | until all passed the intruder / return | of the planned arcs (rad) | min UAV–intruder (m) | at step ends (m) | min UAV–UAV (m) | collisions | left the arena "
+             "| heading sign reversals per run (turns > 1°) | of them until all passed (mean, max) | planning per avoiding UAV (ms, p50 / mean) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for group in GROUPS:
         ref = AUTHORS_REFERENCE[group]
-        lines.append(f"| {group} | *authors' code (issue 15)* | {ref['energy']} | | | | {ref['u2o']} | {ref['u2u']} | "
-                     f"{ref['collisions']} | | {ref['reversals']} | {ref['planning_ms']} |")
+        lines.append(f"| {group} | *authors' code (issue 15)* | {ref['energy']} | {ref.get('phases', '')} | | | {ref['u2o']} | {ref['u2u']} | "
+                     f"{ref['collisions']} | | {ref['reversals']} | {ref.get('reversals_phases', '')} | {ref['planning_ms']} |")
         for label, groups in results.items():
             s = groups.get(group)
             if s is None:
                 continue
             plan = "—" if s["planning_ms_p50"] is None else f"{s['planning_ms_p50']:.1f} / {s['planning_ms_mean']:.1f}"
             lines.append(
-                f"| {group} | {label} | {s['energy_mean']:.1f} ± {s['energy_std']:.1f} | {s['energy_avoidance_mean']:.1f} | "
+                f"| {group} | {label} | {s['energy_mean']:.1f} ± {s['energy_std']:.1f} | "
+                f"{s['energy_avoidance_mean']:.1f} / {s['energy_return_mean']:.1f} | "
                 f"{s['arc_energy_mean']:.1f} ± {s['arc_energy_std']:.1f} | {s['u2o_mean']:.1f} (min {s['u2o_min']:.2f}) | "
                 f"{s['u2o_ends_mean']:.1f} (min {s['u2o_ends_min']:.2f}) | "
                 f"{s['u2u_mean']:.1f} (min {s['u2u_min']:.2f}) | {s['collisions']} / {s['runs']} | {s['left_arena']} | "
                 f"{s['reversals_min']}–{s['reversals_max']} (mean {s['reversals_mean']:.1f}; "
-                f"{s['reversals_1deg_min']}–{s['reversals_1deg_max']}) | {plan} |")
+                f"{s['reversals_1deg_min']}–{s['reversals_1deg_max']}) | "
+                f"{s['reversals_avoidance_mean']:.1f}, {s['reversals_avoidance_max']} | {plan} |")
     return "\n".join(lines) + "\n"
 
 
@@ -190,6 +207,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--particles", type=int, default=200)
     ap.add_argument("--iterations", type=int, default=100)
     ap.add_argument("--uav-speed", type=float, default=None, help="default: the authors' step length max(v, 5)")
+    ap.add_argument("--centre-step", type=float, default=-1.0,
+                    help="the virtual centre's move per step after the first, in the episode and the planner's field "
+                         "(the authors' script: 5 m); -1 (default): the UAV step")
     ap.add_argument("--no-formation", dest="formation", action="store_false",
                     help="the task's episode rule instead of the authors' formation restoration")
     ap.add_argument("--max-steps", type=int, default=80)
@@ -197,6 +217,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=Path, default=None, help="write every run and the summaries here")
     args = ap.parse_args(argv)
+    if args.centre_step < 0 and args.centre_step != -1:
+        raise SystemExit(f"e2coop_authors: centre_step={args.centre_step} is invalid; allowed: -1 (the UAV step) or a number >= 0")
     if args.seeds < 1 or args.particles < 2 or args.iterations < 0 or args.threads < 1 or args.max_steps < 1:
         raise SystemExit(f"e2coop_authors: seeds={args.seeds} (>= 1), particles={args.particles} (>= 2), "
                          f"iterations={args.iterations} (>= 0), threads={args.threads} (>= 1), max_steps={args.max_steps} (>= 1)")

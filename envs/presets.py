@@ -132,22 +132,30 @@ class E2CoopAuthorsEpisode:
     virtual centre moves ``uav_speed · dt`` per step toward the destination; a UAV that
     has passed the intruder targets its slot (centre + its initial offset from it;
     ``moving_slots=False``: only once all have passed), and once all have passed the
-    centre stops. :meth:`make` builds the env with the authors' 5 m "formation restored"
-    radius as its target radius.
+    centre stops. ``centre_step`` (m): the centre's move per step after the first one
+    (``None``: ``uav_speed · dt`` throughout). The authors' centre moves ``max(v, 5)`` in the
+    first step and 5 m after it, because their script sets every non-avoiding UAV's step
+    length to 5 in the first step and the centre moves at the UAVs' mean step length.
+    :meth:`make` builds the env with the authors' 5 m "formation restored" radius as its
+    target radius.
     """
 
-    def __init__(self, env: SwarmAvoidanceEnv, speed: float, *, formation: bool = True, moving_slots: bool = True) -> None:
+    def __init__(self, env: SwarmAvoidanceEnv, speed: float, *, formation: bool = True, moving_slots: bool = True,
+                 centre_step: float | None = None) -> None:
         self.env, self.speed, self.formation = env, _check_speed(speed), bool(formation)
         self.moving_slots = bool(moving_slots)
+        if centre_step is not None and not (math.isfinite(centre_step) and centre_step >= 0):
+            raise ValueError(f"E2CoopAuthorsEpisode: centre_step={centre_step!r} is invalid; allowed: None or a number >= 0")
+        self.centre_step = None if centre_step is None else float(centre_step)
 
     @classmethod
     def make(cls, speed: float, *, formation: bool = True, moving_slots: bool = True, uav_speed: float | None = None,
-             **env_kwargs) -> "E2CoopAuthorsEpisode":
+             centre_step: float | None = None, **env_kwargs) -> "E2CoopAuthorsEpisode":
         """The env (5 m target radius with ``formation``) and its episode driver."""
         if formation:
             env_kwargs.setdefault("target_radius", 5.0)
         return cls(e2coop_authors_env(speed, uav_speed=uav_speed, **env_kwargs), speed, formation=formation,
-                   moving_slots=moving_slots)
+                   moving_slots=moving_slots, centre_step=centre_step)
 
     def reset(self) -> TensorDictBase:
         td = _authors_reset(self.env, self.speed)
@@ -160,6 +168,7 @@ class E2CoopAuthorsEpisode:
             self.env.batch_size[0], 2).clone()
         self.direction = (self.dest - self.centre[0]) / (self.dest - self.centre[0]).norm()
         self.stopped = torch.zeros(self.env.batch_size[0], dtype=torch.bool, device=self.env.device)
+        self.calls = 0
         return td
 
     def passed(self) -> torch.Tensor:
@@ -178,6 +187,9 @@ class E2CoopAuthorsEpisode:
         self.stopped |= passed.all(-1)
         moving = ~self.stopped
         step = e.uav_speed * e.dt
+        if self.centre_step is not None and self.calls > 0:
+            step = self.centre_step
+        self.calls += 1
         left = (self.dest - self.centre).norm(dim=-1).clamp_max(step)
         self.centre = torch.where(moving[:, None], self.centre + left[:, None] * self.direction, self.centre)
         back = passed | self.stopped[:, None]

@@ -213,3 +213,40 @@ def test_every_combination_of_step_variants_plans_valid_actions():
             assert planner.last_planned > 0, combo
             assert torch.isfinite(action).all() and action.abs().max() <= 1.0, combo
             td = step_mdp(ep.env.step(td))
+
+
+def test_centre_step_moves_the_virtual_centre_and_the_planners_trail():
+    # the authors' centre: one UAV step (here 10 m) first, then 5 m per step
+    ep = E2CoopAuthorsEpisode.make(10.0, centre_step=5.0)
+    ep.reset()
+    c0 = ep.centre.clone()
+    ep.before_step()
+    ep.before_step()
+    assert float((ep.centre - c0).norm()) == pytest.approx(15.0, abs=1e-4)
+    planner = E2CoopPolicy(centre_step=5.0).bind(ep.env)
+    ep.env.step_count = torch.full_like(ep.env.step_count, 2)  # the planner's 1-based step 3: three trail sources
+    pos, inten, _ = planner._authors_sources(torch.zeros(1, dtype=torch.long))
+    trail = pos[0, 1:][inten[0, 1:] > 0]
+    assert trail.shape[0] == 3
+    gaps = (trail[1:] - trail[:-1]).norm(dim=-1)
+    assert gaps.tolist() == pytest.approx([10.0, 5.0], abs=1.5)  # pixel rounding
+    with pytest.raises(ValueError, match="centre_step=-2.0 is invalid"):
+        E2CoopPolicy(centre_step=-2.0)
+    with pytest.raises(ValueError, match="centre_step=-1.0 is invalid"):
+        E2CoopAuthorsEpisode.make(3.0, centre_step=-1.0)
+
+
+def test_bench_splits_energy_and_reversals_at_the_pass():
+    import e2coop_authors
+
+    payload = e2coop_authors.main(["--variants", "authors", "--speeds", "8", "--seeds", "1", "--particles", "40",
+                                   "--iterations", "15"])
+    run = payload["runs"]["authors"][0]
+    assert 0 < run["steps_avoidance"] < run["steps"]
+    assert run["energy_avoidance"] <= run["energy"] + 1e-6
+    assert run["reversals_avoidance"] <= run["reversals"]
+    turns = torch.tensor(run["turns_deg"])
+    assert turns.shape == (run["steps"], 3)
+    assert float(turns.abs().sum()) == pytest.approx(math.degrees(run["energy"]), rel=1e-3)
+    with pytest.raises(SystemExit, match="centre_step=-3.0 is invalid"):
+        e2coop_authors.main(["--centre-step", "-3"])

@@ -91,6 +91,11 @@ Deviations from the authors' code that remain with ``variant="authors"`` (and wh
   straight toward the targets' centre, whatever the bends of the pre-planned paths;
 - the image is built only in a window around each avoiding UAV, and beyond the arena
   border the field is extended analytically instead of the authors' mirrored padding;
+- the virtual centre moves one UAV step per step (``centre_step=None``); the authors'
+  script moves it ``max(v, 5)`` in the first step and 5 m after it (it sets every
+  non-avoiding UAV's step to 5 m in the first step, and the centre moves at their mean
+  step); ``centre_step=5`` gives that trail, but with the env's fixed UAV speed the UAVs
+  then fly ahead of their slots and turn back at the ±90° limit (see docs/results.md);
 - the virtual centre stops at the destination instead of oscillating around it, and the
   curvature grid index stops at 350 (the authors' bound of 360 reads outside the grid,
   which gives NaN costs that never win);
@@ -174,6 +179,8 @@ class E2CoopPolicy(Policy):
         alpha: field offset α in ``w(d) = (max(d, guard) + 10 α)^-2``.
         guard: plateau radius of the intruders' field (default: the env's ``d_obs``; the authors' 10).
         swarm_guard, swarm_speed: plateau radius and speed of the virtual swarm centre's field (5 m, 10 m/step).
+        centre_step: metres the virtual centre moves per step after the first (``None``: the UAV step
+            length; the authors' test: 5, their formation speed, see ``code_torchrl.envs.presets``).
         start_distance: detection distance (default ``50 + guard + intruder speed``).
         member_distance: member detection distance of the ``closing`` trigger (default ``d_v2v + 1.5 ΔS``).
         pixel: metres per pixel of the field image; σ = √2 px.
@@ -204,6 +211,7 @@ class E2CoopPolicy(Policy):
         guard: float | None = None,
         swarm_guard: float = 5.0,
         swarm_speed: float = 10.0,
+        centre_step: float | None = None,
         start_distance: float | None = None,
         member_distance: float | None = None,
         pixel: float = 1.0,
@@ -223,6 +231,8 @@ class E2CoopPolicy(Policy):
             raise ValueError(f"E2CoopPolicy: particles={particles} (>= 2), iterations={iterations} (>= 0), n_points={n_points} (>= 2)")
         if pixel <= 0 or swarm_guard < 0 or swarm_speed < 0:
             raise ValueError(f"E2CoopPolicy: pixel={pixel} (> 0), swarm_guard={swarm_guard} (>= 0), swarm_speed={swarm_speed} (>= 0)")
+        if centre_step is not None and not (math.isfinite(centre_step) and centre_step >= 0):
+            raise ValueError(f"E2CoopPolicy: centre_step={centre_step!r} is invalid; allowed: None or a finite number >= 0 (m per step)")
         overrides = {k: v for k, v in dict(trigger=trigger, field=field, arc=arc, cost=cost, pso=pso, init=init).items()
                      if v is not None}
         self.steps = replace(VARIANTS[variant], **overrides)
@@ -234,6 +244,7 @@ class E2CoopPolicy(Policy):
         self.particles, self.iterations, self.n_points = int(particles), int(iterations), int(n_points)
         self.alpha, self.guard_arg = float(alpha), guard
         self.swarm_guard, self.swarm_speed = float(swarm_guard), float(swarm_speed)
+        self.centre_step = None if centre_step is None else float(centre_step)
         self.start_distance_arg, self.member_distance_arg = start_distance, member_distance
         self.pixel = float(pixel)
         self.sigma = math.sqrt(2.0)  # pixels
@@ -425,7 +436,10 @@ class E2CoopPolicy(Policy):
         c0 = torch.round((mid + offset[:, None] * direction) / self.pixel) * self.pixel
         T = int(t.max().item())
         k = torch.arange(T, device=dev, dtype=torch.float32)
-        travel = torch.minimum(k[None] * self.step_length, length[:, None])  # stops at the destination
+        # the first move is one UAV step, the later ones centre_step (the authors' test: 5 m)
+        later = self.step_length if self.centre_step is None else self.centre_step
+        travel = torch.minimum(torch.where(k > 0, self.step_length + (k - 1) * later, 0.0)[None],
+                               length[:, None])  # stops at the destination
         trail = c0[:, None] + travel[..., None] * direction[:, None]
         trail_i = torch.where(k[None] < t[:, None], 10.0 * self.swarm_speed, 0.0)
         pos = torch.round(torch.cat([obs_p, trail / self.pixel], 1))
