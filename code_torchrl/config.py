@@ -142,6 +142,9 @@ class TrainConfig:
     # extending a finished run needs it; the sweeps (conf/experiment) set False.
     keep_buffer: bool = True
     time_budget_s: float = 0.0
+    # metres added to env.d_obs and env.d_v2v in the training episodes only: validation and
+    # test keep the task's distances (docs/results.md, "A safety margin in training")
+    safety_margin: float = 0.0
 
 
 @dataclass
@@ -299,6 +302,7 @@ def validate(cfg: Any) -> None:
            "train.collector_workers", cfg.train.collector_workers, ">= 0 and dividing train.num_envs")
     _check(cfg.algo.baseline_every >= 1, "algo.baseline_every", cfg.algo.baseline_every, ">= 1")
     _check(0.0 <= cfg.algo.lambda_return <= 1.0, "algo.lambda_return", cfg.algo.lambda_return, "[0, 1]")
+    _check(cfg.train.safety_margin >= 0.0, "train.safety_margin", cfg.train.safety_margin, "a float >= 0 (metres)")
     _check(cfg.algo.critic_depth >= 1, "algo.critic_depth", cfg.algo.critic_depth, "an int >= 1")
     _check(cfg.algo.greedy_pull >= 0.0, "algo.greedy_pull", cfg.algo.greedy_pull, "a float >= 0")
     _check(not cfg.algo.greedy_pull or cfg.algo.actor_update == "dpg", "algo.greedy_pull", cfg.algo.greedy_pull,

@@ -14,6 +14,7 @@ losses and ε go to TensorBoard, checkpoints and a JSON summary to the run folde
 from __future__ import annotations
 
 import contextlib
+import copy
 import functools
 import logging
 import math
@@ -69,6 +70,23 @@ def make_env(cfg: Any, batch_size: int, seed: int, actor=None) -> TransformedEnv
     return TransformedEnv(base, Compose(*transforms))
 
 
+def with_safety_margin(cfg: DictConfig) -> DictConfig:
+    """``cfg`` with ``train.safety_margin`` metres added to the collision distances of ``env``.
+
+    The critic cannot place the cliff between a near miss and a collision (a step's outcome
+    flips within a metre) and the actor, which climbs the critic, flies its passes at that
+    cliff. Training against a larger distance puts the cliff outside the task's, while every
+    evaluation keeps the task's own distances.
+    """
+    margin = float(cfg.train.safety_margin)
+    if not margin:
+        return cfg
+    out = copy.deepcopy(cfg)
+    out.env.d_obs = float(cfg.env.d_obs) + margin
+    out.env.d_v2v = float(cfg.env.d_v2v) + margin
+    return out
+
+
 def episode_metrics(batch: TensorDictBase) -> dict[str, torch.Tensor]:
     """Final metrics ``[k]`` of the ``k`` complete episodes of a padded collector batch."""
     last = batch.get(MASK_KEY).sum(-1) - 1
@@ -108,7 +126,7 @@ def make_collector(cfg: DictConfig, env: TransformedEnv, learner: Learner) -> Co
     if workers == 0:
         return Collector(env, learner.policy, **common)
     per_worker = n // workers
-    factories = [functools.partial(make_env, cfg, per_worker, cfg.seed + 1000 * (i + 1), learner.actor) for i in range(workers)]
+    factories = [functools.partial(make_env, with_safety_margin(cfg), per_worker, cfg.seed + 1000 * (i + 1), learner.actor) for i in range(workers)]
     return Collector(factories, learner.policy, num_collectors=workers, sync=True, **common)
 
 
@@ -131,7 +149,7 @@ class Trainer:
         torch.set_num_threads(cfg.train.threads)
         probe = make_env(cfg, cfg.train.num_envs, cfg.seed)  # checks the env values
         self.learner: Learner = build_learner(cfg, probe)
-        self.env = make_env(cfg, cfg.train.num_envs, cfg.seed, self.learner.actor)
+        self.env = make_env(with_safety_margin(cfg), cfg.train.num_envs, cfg.seed, self.learner.actor)
         # periodic evaluations (and the choice of the best actor) use validation seeds;
         # the held-back test seeds are used once, for the final report of the chosen actor
         self.val_env = make_env(cfg, cfg.train.eval_episodes, cfg.train.validation_seed, self.learner.actor)

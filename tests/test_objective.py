@@ -89,3 +89,17 @@ def test_checkpoint_from_before_the_new_options_still_loads(tmp_path):
     new, _ = load_actor(str(run / "checkpoint.pt"))
     for p, q in zip(actor.parameters(), new.parameters()):
         assert torch.equal(p, q)
+
+
+def test_a_safety_margin_widens_the_training_episodes_only(tmp_path):
+    from code_torchrl.config import ConfigError, validate
+    from code_torchrl.train import Trainer
+
+    cfg = _compose("train.safety_margin=5", f"run_dir={tmp_path}", "train.num_envs=4", "train.eval_episodes=4")
+    trainer = Trainer(cfg)
+    assert (trainer.env.base_env.d_obs, trainer.env.base_env.d_v2v) == (15.0, 15.0)
+    for env in (trainer.val_env, trainer.test_env):
+        assert (env.base_env.d_obs, env.base_env.d_v2v) == (10.0, 10.0)
+    assert cfg.env.d_obs == 10.0  # the run's own config keeps the task's distance
+    with pytest.raises(ConfigError, match="train.safety_margin=-1.0 is invalid"):
+        validate(_compose("train.safety_margin=-1"))
