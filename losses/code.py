@@ -161,8 +161,7 @@ class CoDeLoss(EpisodeLoss):
     target_actor_network_params: TensorDictParams
     target_value_network_params: TensorDictParams
 
-    out_keys = ["loss_actor", "loss_value", "q_tot", "baseline", "advantage_mean", "advantage_std", "td_error",
-                "greedy_gain"]
+    out_keys = ["loss_actor", "loss_value", "q_tot", "baseline", "advantage_mean", "advantage_std", "td_error"]
     critic_signature = "critic(state, joint_obs, joint_action, action_mask) -> [*, 1]"
     td_critic_input = ("[*, n, D + d + 1 (+ S with use_state)]: each agent's observation, its action (zero where "
                        "masked), its mask bit (and the state); Q is the mean of its [*, n, 1] output over the agents, "
@@ -248,6 +247,8 @@ class CoDeLoss(EpisodeLoss):
         self.baseline_every = baseline_every
         self.lambda_return = float(lambda_return)
         self.greedy_pull = float(greedy_pull)
+        if self.greedy_pull:
+            self.out_keys = [*self.out_keys, "greedy_gain"]
         self.register_buffer("forward_calls", torch.zeros((), dtype=torch.long))
         self._register_load_state_dict_pre_hook(_default_forward_calls)
 

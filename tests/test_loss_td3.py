@@ -187,3 +187,8 @@ def _greedy_inputs(loss, batch):
 def test_bad_greedy_pull_is_a_one_line_error(kw):
     with pytest.raises(ValueError, match="greedy_pull"):
         _loss(**kw)
+
+
+def test_greedy_gain_is_an_output_key_only_with_the_pull():
+    assert "greedy_gain" in _loss(greedy_pull=0.5)[0].out_keys
+    assert "greedy_gain" not in _loss()[0].out_keys
