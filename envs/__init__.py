@@ -3,7 +3,9 @@
 Importing this package also registers the Gymnasium id ``"CoDeSwarm-v0"`` (see
 :mod:`code_torchrl.envs.gym_wrapper`); registration is idempotent.
 """
-from .swarm import METRIC_KEYS, SwarmAvoidanceEnv
+from .rules import REWARD_MODES, SwarmState, TaskRules, register_reward_mode
+from .specs import METRIC_KEYS
+from .swarm import SwarmAvoidanceEnv
 
 GYM_ID = "CoDeSwarm-v0"
 
@@ -21,4 +23,5 @@ try:  # gymnasium is a dependency, but the simulator itself does not need it
 except ImportError:  # pragma: no cover
     pass
 
-__all__ = ["GYM_ID", "METRIC_KEYS", "SwarmAvoidanceEnv", "register_gym"]
+__all__ = ["GYM_ID", "METRIC_KEYS", "REWARD_MODES", "SwarmAvoidanceEnv", "SwarmState", "TaskRules", "register_gym",
+           "register_reward_mode"]

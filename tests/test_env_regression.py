@@ -1,12 +1,13 @@
-"""The fast environment step against a slow, plainly written reference.
+"""The environment's two step kernels against the task's rules (``envs/rules.py``).
 
-``SwarmAvoidanceEnv`` stores its state batch-last in a preallocated workspace and
-computes every swept distance in one gather (see ``envs/swarm.py``). The reference
-below is the straightforward batch-first version of the same physics, written for
-reading, not for speed. Both start from the same initial conditions (copied from the
-environment after a seeded reset) and get the same actions; every output must agree
-to float32 rounding for a few dozen steps, with UAVs turning, passing waypoints,
-arriving, colliding and leaving the sensor's view.
+``SwarmAvoidanceEnv`` runs the rules through a batched kernel (``envs/kernel.py``, batch-last
+workspace, every swept distance in one gather) and, at B = 1 on the CPU, a kernel in plain
+Python floats (``envs/_scalar.py``). ``TaskRules.step`` is the same task written for reading,
+batch first. Here both kernels start from random states (put in with ``env.set_state``)
+and from seeded resets, get the same actions as the rules, and every output must agree
+to float32 rounding: one step from many random states (every registered reward mode,
+the objective's options), and whole episodes with UAVs turning, passing waypoints,
+arriving, colliding, leaving the arena and the sensor's view.
 """
 from __future__ import annotations
 
@@ -15,161 +16,123 @@ import math
 import pytest
 import torch
 
-from code_torchrl.envs import SwarmAvoidanceEnv
+from code_torchrl.envs import REWARD_MODES, SwarmAvoidanceEnv, SwarmState, TaskRules
+from code_torchrl.envs.rules import StepResult
 
 ATOL = 1e-5  # normalised observations, rewards
 ATOL_M = 1e-3  # metres (positions up to 300 m in float32)
 
 
-def _wrap(a):
-    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+def assert_step_matches(nxt, want: StepResult, metrics: dict[str, torch.Tensor]) -> None:
+    """The env's ``"next"`` tensordict against the rules' step result and running metrics."""
+    B, n = want.individual_reward.shape
+    torch.testing.assert_close(nxt["agents", "observation"], want.seen.observation, atol=ATOL, rtol=0)
+    assert torch.equal(nxt["agents", "visible"], want.seen.visible)
+    torch.testing.assert_close(nxt["state"], want.seen.state, atol=ATOL, rtol=0)
+    torch.testing.assert_close(nxt["agents", "individual_reward"].squeeze(-1), want.individual_reward, atol=ATOL, rtol=0)
+    torch.testing.assert_close(nxt["agents", "reward"], want.team_reward[:, None, None].expand(B, n, 1), atol=ATOL, rtol=0)
+    assert torch.equal(nxt["terminated"].squeeze(-1), want.terminated)
+    assert torch.equal(nxt["truncated"].squeeze(-1), want.truncated)
+    assert torch.equal(nxt["done"].squeeze(-1), want.terminated | want.truncated)
+    met = nxt["metrics"]
+    for key in ("collision", "success", "steps"):
+        assert torch.equal(met[key], metrics[key]), key
+    for key in ("min_dist_u2o", "min_dist_u2u", "path_length"):
+        torch.testing.assert_close(met[key], metrics[key], atol=ATOL_M, rtol=0, msg=key)
+    torch.testing.assert_close(met["energy"], metrics["energy"], atol=ATOL, rtol=0)
+    torch.testing.assert_close(met["episode_reward"], metrics["episode_reward"], atol=1e-4, rtol=0)
 
 
-def _swept(p_a, v_a, p_b, v_b, dt):
-    rel = p_a - p_b
-    rm = (v_a - v_b) * dt
-    denom = (rm * rm).sum(-1)
-    tau = (-(rel * rm).sum(-1) / denom.clamp_min(1e-12)).clamp(0.0, 1.0)
-    return (rel + rm * tau.unsqueeze(-1)).norm(dim=-1)
+def step_both(env: SwarmAvoidanceEnv, td, state: SwarmState, metrics: dict, action: torch.Tensor):
+    """Step the env and the rules with ``action`` [B, n, 1]; check that they agree; the rules' new
+    state, step result and metrics."""
+    td["agents", "action"] = action
+    nxt = env.step(td)["next"]
+    after, want = env.rules.step(state, action.squeeze(-1))
+    metrics = TaskRules.add_up(metrics, want)
+    assert_step_matches(nxt, want, metrics)
+    assert_state_matches(env, after)
+    return after, want, metrics
 
 
-class Reference:
-    """Batch-first reference physics, initialised from an environment right after reset."""
-
-    def __init__(self, env: SwarmAvoidanceEnv) -> None:
-        self.e = env
-        self.n, self.m, self.W = env.n_uavs, env.n_obstacles, env.n_waypoints
-        self.pos = env.uav_pos.clone()
-        self.heading = env.uav_heading.clone()
-        self.start = env.start_pos.clone()
-        self.wps = env.waypoints.clone()
-        self.opos = env.obs_pos.clone()
-        self.ovel = env.obs_vel.clone()
-        B = self.pos.shape[0]
-        self.wp = torch.zeros(B, self.n, dtype=torch.long)
-        self.arrived = torch.zeros(B, self.n, dtype=torch.bool)
-        self.steps = torch.zeros(B, dtype=torch.long)
-        self.coll = torch.zeros(B, dtype=torch.bool)
-        self.exited = torch.zeros(B, dtype=torch.bool)
-        self.succ = torch.zeros(B, dtype=torch.bool)
-        self.path = torch.zeros(B, self.n)
-        self.energy = torch.zeros(B, self.n)
-        self.ep_rew = torch.zeros(B)
-        d_uo, d_uu = self.pairs(torch.zeros_like(self.pos), torch.ones(B, self.n, dtype=torch.bool), sweep=False)
-        self.min_uo, self.min_uu = self.smin(d_uo), self.smin(d_uu)
-
-    def target(self):
-        return self.wps.gather(2, self.wp[..., None, None].expand(*self.wp.shape, 1, 2)).squeeze(2)
-
-    def path_dir(self):
-        nodes = torch.cat([self.start.unsqueeze(2), self.wps], 2)
-        prev = nodes.gather(2, self.wp[..., None, None].expand(*self.wp.shape, 1, 2)).squeeze(2)
-        seg = self.target() - prev
-        return seg / seg.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-
-    def pairs(self, vel, active, sweep=True):
-        dt = self.e.dt if sweep else 0.0
-        ovel = self.ovel if sweep else torch.zeros_like(self.ovel)
-        d_uo = _swept(self.pos[:, :, None], vel[:, :, None], self.opos[:, None], ovel[:, None], dt)
-        d_uo = torch.where(active[:, :, None], d_uo, torch.inf)
-        d_uu = _swept(self.pos[:, :, None], vel[:, :, None], self.pos[:, None], vel[:, None], dt)
-        ok = active[:, :, None] & active[:, None, :] & ~torch.eye(self.n, dtype=torch.bool)
-        return d_uo, torch.where(ok, d_uu, torch.inf)
-
-    def smin(self, d):
-        if d.shape[-1] == 0 or d.numel() == 0:
-            return torch.full((self.pos.shape[0],), self.e._no_pair)
-        f = d.flatten(1).amin(1)
-        return torch.where(torch.isfinite(f), f, torch.full_like(f, self.e._no_pair))
-
-    def observe(self):
-        e, n, m = self.e, self.n, self.m
-        B, V = self.pos.shape[0], n + m
-        scale = torch.tensor(e.arena)
-        hu = torch.stack([self.heading.cos(), self.heading.sin()], -1)
-        vel = hu * e.uav_speed * (~self.arrived).unsqueeze(-1)
-        obs = torch.zeros(B, n, V, 4, 2)
-        vis = torch.zeros(B, n, V, dtype=torch.bool)
-        objs_p = torch.cat([self.pos, self.opos], 1)
-        objs_v = torch.cat([vel, self.ovel], 1)
-        present = torch.cat([~self.arrived, torch.ones(B, m, dtype=torch.bool)], 1)
-        cos_half = math.cos(math.radians(e.fov_deg / 2)) if e.fov_deg < 360 else -2.0
-        for i in range(n):
-            others = [i] + [j for j in range(V) if j != i]
-            for r, j in enumerate(others):
-                rel = objs_p[:, j] - self.pos[:, i]
-                dist = rel.norm(dim=-1)
-                cosb = (rel * hu[:, i]).sum(-1) / dist.clamp_min(1e-6)
-                seen = (dist <= e.sensing_range) & (cosb >= cos_half) & present[:, j]
-                if r == 0:
-                    seen = torch.ones_like(seen)
-                    obs[:, i, 0, 0] = self.pos[:, i] / scale
-                    obs[:, i, 0, 2] = (self.target()[:, i] - self.pos[:, i]) / scale
-                    obs[:, i, 0, 3] = self.path_dir()[:, i]
-                else:
-                    obs[:, i, r, 0] = rel / e.sensing_range
-                obs[:, i, r, 1] = objs_v[:, j] / e.uav_speed
-                obs[:, i, r] *= seen[:, None, None]
-                vis[:, i, r] = seen
-        state = torch.cat([(self.pos / scale).flatten(1), (vel / e.uav_speed).flatten(1),
-                           (self.target() / scale).flatten(1), (self.opos / scale).flatten(1),
-                           (self.ovel / e.uav_speed).flatten(1)], 1)
-        if e.observe_time:
-            state = torch.cat([state, (1 - self.steps / e.max_steps).unsqueeze(1)], 1)
-        return obs, vis, state
-
-    def step(self, action):
-        e = self.e
-        a = action.reshape(self.pos.shape[0], self.n).clamp(-1, 1)
-        active = ~self.arrived
-        tgt, pdir = self.target(), self.path_dir()
-        turn = a * e.max_turn * active
-        self.heading = _wrap(self.heading + turn)
-        hu = torch.stack([self.heading.cos(), self.heading.sin()], -1)
-        vel = hu * e.uav_speed * active.unsqueeze(-1)
-        d_uo, d_uu = self.pairs(vel, active)
-        hit = (d_uo < e.d_obs).flatten(1).any(1) | (d_uu < e.d_v2v).flatten(1).any(1)
-        if e.reward_direction == "target":
-            ref = tgt - self.pos
-            ref = ref / ref.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-        else:
-            ref = pdir
-        r = torch.where(active, (hu * ref).sum(-1), torch.ones_like(self.heading)) - e.r_energy * turn.abs()
-        new = self.pos + vel * e.dt
-        last = self.wp >= self.W - 1
-        d_t = _swept(self.pos, vel, tgt, torch.zeros_like(tgt), e.dt)
-        passed = ((new - tgt) * pdir).sum(-1) >= 0
-        reached = active & torch.where(last, d_t <= e.target_radius, passed | (d_t <= e.target_radius))
-        self.pos = new
-        self.opos = self.opos + self.ovel * e.dt
-        self.arrived = self.arrived | (reached & last)
-        self.wp = self.wp + (reached & ~last).long()
-        self.steps = self.steps + 1
-        success = self.arrived.all(1) & ~hit
-        core = r.mean(1) if e.reward_mode == "ave" else r.amin(1)
-        out_of = ((self.pos < 0) | (self.pos > torch.tensor(e.arena))).any(-1) & ~self.arrived
-        team = core + e.r_collide * hit + e.r_target * success + e.r_exit * out_of.any(1)
-        if e.absorbing_success:  # the arrived swarm's 1 per step, up to the horizon
-            team = team + success * (e.max_steps - self.steps)
-        timed_out = self.steps >= e.max_steps
-        term = hit | success
-        if e.leave_arena == "terminate":
-            term = term | out_of.any(1)
-        if e.timeout == "terminate":
-            term = term | timed_out
-        trunc = ~term & (timed_out | out_of.any(1))
-        self.min_uo = torch.minimum(self.min_uo, self.smin(d_uo))
-        self.min_uu = torch.minimum(self.min_uu, self.smin(d_uu))
-        self.coll, self.succ = self.coll | hit, self.succ | success
-        self.exited = self.exited | out_of.any(1)
-        self.path = self.path + e.uav_speed * e.dt * active
-        self.energy = self.energy + turn.abs()
-        self.ep_rew = self.ep_rew + team
-        obs, vis, state = self.observe()
-        return dict(obs=obs, vis=vis, state=state, ri=r, team=team, term=term, trunc=trunc)
+def assert_state_matches(env: SwarmAvoidanceEnv, want: SwarmState) -> None:
+    got = env.get_state()
+    torch.testing.assert_close(got.uav_pos, want.uav_pos, atol=ATOL_M, rtol=0)
+    torch.testing.assert_close(got.obs_pos, want.obs_pos, atol=ATOL_M, rtol=0)
+    torch.testing.assert_close(torch.cos(got.uav_heading - want.uav_heading), torch.ones_like(got.uav_heading),
+                               atol=ATOL, rtol=0)
+    assert torch.equal(got.arrived, want.arrived) and torch.equal(got.wp_index, want.wp_index)
+    assert torch.equal(got.steps, want.steps)
 
 
-CASES = [
+# ----------------------------------------------------------------------------- random states
+def random_state(rules: TaskRules, n: int, m: int, W: int, B: int, g: torch.Generator) -> SwarmState:
+    """States no seeded reset makes: objects crowded into a 100 m square (collisions, sensing), some near
+    the arena's edge, waypoints within 40 m (passing, arriving), from none to all UAVs arrived, any step."""
+    def uniform(shape, low, high):
+        return low + (high - low) * torch.rand(shape, generator=g)
+
+    width, length = rules.arena
+    corner = torch.stack([uniform((B, 1), -10.0, width - 90.0), uniform((B, 1), -10.0, length - 90.0)], -1)
+    uav_pos = corner + uniform((B, n, 2), 0.0, 100.0)
+    waypoints = uav_pos.unsqueeze(2) + uniform((B, n, W, 2), -40.0, 40.0)
+    arrived = torch.rand(B, n, generator=g) < torch.rand(B, 1, generator=g)  # from none to all
+    wp_index = torch.where(arrived, W - 1, torch.randint(0, W, (B, n), generator=g))
+    speed = uniform((B, m, 1), 0.0, 8.0)
+    return SwarmState(
+        uav_pos=uav_pos, uav_heading=uniform((B, n), -math.pi, math.pi),
+        start_pos=uav_pos + uniform((B, n, 2), -30.0, 30.0), waypoints=waypoints, wp_index=wp_index,
+        arrived=arrived, obs_pos=corner + uniform((B, m, 2), 0.0, 100.0),
+        obs_vel=speed * torch.nn.functional.normalize(uniform((B, m, 2), -1.0, 1.0), dim=-1),
+        steps=torch.randint(0, rules.max_steps, (B,), generator=g),
+    )
+
+
+def take(state: SwarmState, rows) -> SwarmState:
+    return SwarmState(**{key: value[rows] for key, value in vars(state).items()})
+
+
+RANDOM_CASES = [
+    # n, m, env options
+    (1, 0, {}),
+    (2, 1, {}),
+    (3, 2, {"reward_direction": "original", "fov_deg": 120.0, "sensing_range": 60.0}),
+    (3, 2, {"timeout": "terminate", "leave_arena": "terminate", "absorbing_success": True, "r_energy": 0.5,
+            "observe_time": True, "r_exit": -7.0, "max_steps": 20}),
+    (5, 3, {"fov_deg": 360.0, "n_waypoints": 1, "r_exit": -3.0}),
+]
+
+
+@pytest.mark.parametrize("reward", sorted(REWARD_MODES))
+@pytest.mark.parametrize("n,m,options", RANDOM_CASES)
+@pytest.mark.parametrize("backend", ["batched", "scalar"])
+def test_kernels_follow_the_rules_from_random_states(backend, n, m, options, reward):
+    B, steps = 64, 3
+    env = SwarmAvoidanceEnv(n, m, batch_size=B if backend == "batched" else 1, reward=reward, seed=0, **options)
+    assert env.use_scalar_step == (backend == "scalar")
+    W = env.n_waypoints
+    g = torch.Generator().manual_seed(n * 10 + m)
+    start = random_state(env.rules, n, m, W, B, g)
+    events = torch.zeros(5, dtype=torch.long)  # collisions, arrivals, waypoint advances, episode ends, successes
+    for rows in [slice(None)] if backend == "batched" else [slice(b, b + 1) for b in range(0, B, 4)]:
+        state = take(start, rows)
+        env.reset()
+        env.set_state(state)
+        assert_state_matches(env, state)
+        metrics = env.metric
+        td = env.observe()
+        for _ in range(steps):
+            action = torch.rand(*state.uav_heading.shape, 1, generator=g) * 2.4 - 1.2  # some outside [-1, 1]
+            after, want, metrics = step_both(env, td, state, metrics, action)
+            events += torch.stack([want.collision.sum(), (after.arrived & ~state.arrived).sum(),
+                                   (after.wp_index > state.wp_index).sum(), (want.terminated | want.truncated).sum(), want.success.sum()])
+            state, td = after, env.step_mdp(td)
+    # the states exercised the rules: collisions (where there is a pair), arrivals, passed waypoints, ends, successes
+    assert (events[0] > 0) == (n + m > 1) and (events[2] > 0) == (W > 1) and bool((events[[1, 3, 4]] > 0).all()), events
+
+
+# ----------------------------------------------------------------------------- whole episodes
+EPISODE_CASES = [
     # n, m, env kwargs, policy, batch, steps
     (3, 2, {}, "random", 48, 30),
     (3, 2, {}, "follow", 48, 30),
@@ -183,7 +146,7 @@ CASES = [
             "max_steps": 20}, "mixed", 32, 30),
     (3, 2, {"timeout": "terminate", "leave_arena": "terminate", "absorbing_success": True, "r_energy": 1.0,
             "observe_time": True, "reward": "min"}, "follow", 48, 30),
-    # B = 1 runs the plain-Python step (envs/_scalar.py): the same physics
+    # B = 1 runs the plain-Python kernel (envs/_scalar.py)
     (3, 2, {}, "random", 1, 30),
     (3, 2, {}, "follow", 1, 30),
     (2, 1, {"reward": "min", "reward_direction": "original"}, "mixed", 1, 30),
@@ -197,57 +160,37 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("n,m,kwargs,policy,B,T", CASES)
-def test_matches_reference(n, m, kwargs, policy, B, T):
+@pytest.mark.parametrize("n,m,kwargs,policy,B,T", EPISODE_CASES)
+def test_kernels_follow_the_rules_over_an_episode(n, m, kwargs, policy, B, T):
+    """From a seeded reset the rules carry their own state: drift over the episode would show."""
     env = SwarmAvoidanceEnv(n, m, batch_size=B, seed=11, **kwargs)
     td = env.reset()
-    ref = Reference(env)
-    obs, vis, state = ref.observe()
-    torch.testing.assert_close(td["agents", "observation"], obs, atol=ATOL, rtol=0)
-    assert torch.equal(td["agents", "visible"], vis)
-    torch.testing.assert_close(td["state"], state, atol=ATOL, rtol=0)
-    torch.testing.assert_close(td["metrics", "min_dist_u2o"], ref.min_uo, atol=ATOL_M, rtol=0)
-    torch.testing.assert_close(td["metrics", "min_dist_u2u"], ref.min_uu, atol=ATOL_M, rtol=0)
+    state, metrics = env.get_state(), env.metric
+    seen = env.rules.observe(state)
+    torch.testing.assert_close(td["agents", "observation"], seen.observation, atol=ATOL, rtol=0)
+    assert torch.equal(td["agents", "visible"], seen.visible)
+    torch.testing.assert_close(td["state"], seen.state, atol=ATOL, rtol=0)
     g = torch.Generator().manual_seed(5)
+    collided = exited = torch.zeros(B, dtype=torch.bool)
     for t in range(T):
         if policy == "follow" or (policy == "mixed" and t % 2 == 0):
             a = env.path_following_action()
         else:
             a = torch.rand(B, n, 1, generator=g) * 2.4 - 1.2  # some outside [-1, 1]: clamped
-        td["agents", "action"] = a
-        nxt = env.step(td)["next"]
-        want = ref.step(a)
-        torch.testing.assert_close(nxt["agents", "observation"], want["obs"], atol=ATOL, rtol=0)
-        assert torch.equal(nxt["agents", "visible"], want["vis"])
-        torch.testing.assert_close(nxt["state"], want["state"], atol=ATOL, rtol=0)
-        torch.testing.assert_close(nxt["agents", "individual_reward"].squeeze(-1), want["ri"], atol=ATOL, rtol=0)
-        torch.testing.assert_close(nxt["agents", "reward"], want["team"][:, None, None].expand(B, n, 1),
-                                   atol=ATOL, rtol=0)
-        assert torch.equal(nxt["terminated"].squeeze(-1), want["term"])
-        assert torch.equal(nxt["truncated"].squeeze(-1), want["trunc"])
-        assert torch.equal(nxt["done"].squeeze(-1), want["term"] | want["trunc"])
-        met = nxt["metrics"]
-        assert torch.equal(met["collision"], ref.coll) and torch.equal(met["success"], ref.succ)
-        assert torch.equal(met["steps"], ref.steps)
-        torch.testing.assert_close(met["min_dist_u2o"], ref.min_uo, atol=ATOL_M, rtol=0)
-        torch.testing.assert_close(met["min_dist_u2u"], ref.min_uu, atol=ATOL_M, rtol=0)
-        torch.testing.assert_close(met["path_length"], ref.path, atol=ATOL_M, rtol=0)
-        torch.testing.assert_close(met["energy"], ref.energy, atol=ATOL, rtol=0)
-        torch.testing.assert_close(met["episode_reward"], ref.ep_rew, atol=1e-4, rtol=0)
-        torch.testing.assert_close(env.uav_pos, ref.pos, atol=ATOL_M, rtol=0)
-        assert torch.equal(env.arrived, ref.arrived) and torch.equal(env.wp_index, ref.wp)
+        state, want, metrics = step_both(env, td, state, metrics, a)
+        collided, exited = collided | want.collision, exited | env.rules.left_arena(state)
         td = env.step_mdp(td)
     if policy == "follow" and m == 0:
-        assert bool(ref.arrived.all())  # the case exercised arrivals
+        assert bool(state.arrived.all())  # the case exercised arrivals
     if policy == "random" and n > 1 and B > 1:
-        assert bool(ref.coll.any())  # ... and collisions
+        assert bool(collided.any())  # ... and collisions
     if "r_exit" in kwargs:
-        assert bool(ref.exited.any())  # ... and exits, with their penalty
+        assert bool(exited.any())  # ... and exits, with their penalty
 
 
 @pytest.mark.parametrize("seed", range(8))
 def test_plain_python_step_matches_tensor_step(seed):
-    """At B = 1 the env steps in plain Python floats; the batched tensor step must agree with it."""
+    """At B = 1 the env steps in plain Python floats; the batched kernel must agree with it, resets included."""
     fast, slow = (SwarmAvoidanceEnv(3, 2, batch_size=1, seed=seed) for _ in range(2))
     slow.use_scalar_step = False
     assert fast.use_scalar_step

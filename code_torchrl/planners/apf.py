@@ -44,7 +44,7 @@ class APFPolicy(Policy):
         """``−∇U`` at every UAV, ``[B, n, 2]``."""
         e = self._require_env()
         pos, active = e.uav_pos, ~e.arrived
-        force = -self.k_att * (pos - e._current_waypoint())
+        force = -self.k_att * (pos - e.current_waypoint)
         v_uav = unit(e.uav_heading) * e.uav_speed * active.unsqueeze(-1)
         sources = [(e.obs_pos + self.lookahead * e.obs_vel, self.rho0_obstacle, None)]
         eye = torch.eye(e.n_uavs, dtype=torch.bool, device=e.device)

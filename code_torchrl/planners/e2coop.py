@@ -322,7 +322,7 @@ class E2CoopPolicy(Policy):
         v_now = unit(head) * e.uav_speed * active.unsqueeze(-1)
         path_turn = e.path_following_action().squeeze(-1) * e.max_turn
         v_path = unit(head + path_turn) * e.uav_speed
-        to_wp = e._current_waypoint() - pos
+        to_wp = e.current_waypoint - pos
         dir_wp = to_wp / to_wp.norm(dim=-1, keepdim=True).clamp_min(1e-6)
         # obstacles [B, n, m]
         rel = e.obs_pos[:, None] - pos[:, :, None]

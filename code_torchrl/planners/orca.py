@@ -65,7 +65,7 @@ class ORCAPolicy(Policy):
         B, n, m = e.batch_size[0], e.n_uavs, e.n_obstacles
         pos = e.uav_pos.detach().cpu().double()
         heading = e.uav_heading.detach().cpu().double()
-        target = e._current_waypoint().detach().cpu().double()
+        target = e.current_waypoint.detach().cpu().double()
         obs_p, obs_v = e.obs_pos.detach().cpu().double(), e.obs_vel.detach().cpu().double()
         arrived = e.arrived.detach().cpu()
         done = done_rows(tensordict)

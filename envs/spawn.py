@@ -1,0 +1,80 @@
+"""Starting episodes: scenarios drawn from the environment's generator, written into the workspace.
+
+A full reset draws one scenario per environment; partial resets (a few environments at a
+time, as collectors do) take theirs from a pool drawn in bulk, since one vectorised draw
+costs about as much as a single one. Same seed → same sequence of episodes.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+
+from .rules import TaskRules
+from .scenario import ScenarioTensors, sample_scenarios
+from .workspace import Workspace
+
+_TWO_PI = 2 * math.pi
+
+
+class Spawner:
+    """Draws scenarios for ``ws``'s environments and writes them in as new episodes."""
+
+    def __init__(self, rules: TaskRules, ws: Workspace, rng: torch.Generator, device: torch.device,
+                 scenario_kwargs: dict[str, Any]) -> None:
+        self.rules, self.ws, self.rng, self.device = rules, ws, rng, device
+        self.scenario_kwargs = scenario_kwargs
+        self.pool: dict[str, torch.Tensor] | None = None
+        self.pool_next = 0
+
+    def discard_pool(self) -> None:
+        """Forget the scenarios drawn ahead, so that what follows depends only on the generator's state."""
+        self.pool, self.pool_next = None, 0
+
+    def tables(self, sc: ScenarioTensors) -> dict[str, torch.Tensor]:
+        """Batch-last tables ``[..., k]`` of ``k`` sampled scenarios, with what the state derives from them."""
+        pos = sc.uav_pos.permute(1, 2, 0)  # [n, 2, k]
+        wp = sc.waypoints.permute(1, 2, 3, 0)  # [n, W, 2, k]
+        seg = wp - torch.cat([pos.unsqueeze(1), wp[:, :-1]], dim=1)
+        sq = seg * seg
+        dirs = seg / (sq[:, :, :1] + sq[:, :, 1:]).sqrt().clamp_min(1e-6)
+        d_uu, d_uo = self.rules.spawn_distances(sc.uav_pos, sc.obstacle_pos)  # B-first [k]
+        return {
+            "uav_pos": pos, "heading_plus_pi": torch.remainder(sc.uav_heading.t() + math.pi, _TWO_PI),
+            "wp": torch.cat([wp, dirs], dim=2), "obs_pos": sc.obstacle_pos.permute(1, 2, 0),
+            "ovel": sc.obstacle_vel.permute(1, 2, 0), "min_dist_u2u": d_uu, "min_dist_u2o": d_uo,
+        }
+
+    def draw_all(self, k: int) -> dict[str, torch.Tensor]:
+        """``k`` scenarios drawn now (a full reset)."""
+        return self.tables(sample_scenarios(k, rng=self.rng, device=self.device, **self.scenario_kwargs))
+
+    def draw_some(self, k: int) -> dict[str, torch.Tensor]:
+        """``k`` scenarios for a partial reset, from the pool (drawn again in bulk when it runs out)."""
+        pool = self.pool
+        if pool is None or self.pool_next + k > pool["heading_plus_pi"].shape[-1]:
+            pool = self.pool = self.draw_all(max(k, 256, self.ws.batch // 4))
+            self.pool_next = 0
+        a, b = self.pool_next, self.pool_next + k
+        self.pool_next = b
+        return {key: val[..., a:b] for key, val in pool.items()}
+
+    def write(self, t: dict[str, torch.Tensor], idx) -> None:
+        """Start new episodes in the environments ``idx`` (a slice or an index tensor) from tables ``t``."""
+        ws, rules = self.ws, self.rules
+        ws.uav_xy[..., idx] = t["uav_pos"]
+        ws.start[..., idx] = t["uav_pos"]
+        ws.heading_plus_pi_nb[:, idx] = t["heading_plus_pi"]
+        ws.waypoints[..., idx] = t["wp"]
+        ws.obstacle_xy[..., idx] = t["obs_pos"]
+        ws.obstacle_vel[..., idx] = t["ovel"]
+        ws.obstacle_disp[..., idx] = t["ovel"] * rules.dt
+        ws.state_obstacle_vel[..., idx] = t["ovel"] / rules.uav_speed
+        ws.current_wp[..., idx] = t["wp"][:, :1]
+        ws.target_xy[..., idx] = t["wp"][:, 0, :2]
+        ws.wp_index[:, idx] = 0
+        for buf, val in ((ws.arrived, 0.0), (ws.active, 1.0), (ws.turn_scale, rules.max_turn),
+                         (ws.step_length, rules.uav_speed * rules.dt), (ws.present_uav, 1.0),
+                         (ws.pair_penalty_uav, 0.0), (ws.wp_not_last, float(ws.n_waypoints > 1))):
+            buf[..., idx] = val
