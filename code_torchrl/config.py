@@ -15,7 +15,6 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 ALGORITHMS = ("code", "naive_default", "maddpg", "vdn", "iql", "shapley", "coma")
-REWARDS = ("ave", "min")
 FEATURES = ("raw", "ego", "ego_approach")  # code_torchrl.models.FEATURES (kept here so configs load without torch)
 LOGGERS = ("tensorboard", "csv")  # TorchRL loggers that write to the run folder (the project stays wandb-free)
 
@@ -268,10 +267,9 @@ def check_device(device: str, key: str = "device") -> None:
 def validate(cfg: Any) -> None:
     """Check choices and ranges that types alone cannot express.
 
-    Environment values are checked by ``SwarmAvoidanceEnv`` itself when the app builds it,
-    still before any work; they are not repeated here.
+    Environment values (the reward mode ``reward`` too) are checked by ``SwarmAvoidanceEnv``
+    itself when the app builds it, still before any work; they are not repeated here.
     """
-    _check(cfg.reward in REWARDS, "reward", cfg.reward, " | ".join(REWARDS))
     _check(cfg.algo.name in ALGORITHMS, "algo.name", cfg.algo.name, " | ".join(ALGORITHMS))
     _check(cfg.algo.baseline in ("counterfactual", "default_action"), "algo.baseline", cfg.algo.baseline, "counterfactual | default_action")
     for key in ("actor_features", "critic_features"):
