@@ -20,9 +20,7 @@ import sys
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from code_torchrl.algorithms import build_learner
-from code_torchrl.checkpoint import load_checkpoint
-from code_torchrl.config import saved_config
+from code_torchrl.algorithms import load_learner
 from code_torchrl.models import make_policy
 from code_torchrl.train import make_env
 
@@ -41,11 +39,7 @@ def _discounted_returns(reward: torch.Tensor, valid: torch.Tensor, gamma: float)
 
 def calibration(checkpoint: str, episodes: int, seed: int, lookback: int) -> dict[str, list[dict[str, float]]]:
     """Per outcome, for ``k = 0 .. lookback - 1`` steps before the end: count, mean Q, mean return."""
-    state = load_checkpoint(checkpoint, map_location="cpu")
-    cfg = saved_config(state["config"])
-    cfg.device = "cpu"
-    learner = build_learner(cfg, make_env(cfg, 1, 0))
-    learner.load_state_dict(state["learner"])
+    learner, cfg, _ = load_learner(checkpoint)
     loss = learner.loss
     if not hasattr(loss, "value_network_params") or cfg.algo.name not in ("code", "naive_default", "maddpg"):
         raise ValueError(f"algo {cfg.algo.name!r} has no centralised critic Q(s, o, a); allowed: code | naive_default | maddpg")

@@ -251,6 +251,20 @@ def build_learner(cfg, env: EnvBase) -> Learner:
     return builder(cfg, env)
 
 
+def load_learner(checkpoint_path: str, device: str = "cpu") -> tuple[Learner, Any, dict[str, Any]]:
+    """The whole learner of a checkpoint (actor, critic, loss), its config on the schema, and the checkpoint's contents."""
+    from code_torchrl.checkpoint import load_checkpoint
+    from code_torchrl.config import saved_config
+    from code_torchrl.train import make_env
+
+    state = load_checkpoint(checkpoint_path, map_location=device)
+    cfg = saved_config(state["config"])  # a checkpoint written before an option existed still loads
+    cfg.device = device
+    learner = build_learner(cfg, make_env(cfg, 1, 0))
+    learner.load_state_dict(state["learner"])
+    return learner, cfg, state
+
+
 def load_actor(checkpoint_path: str, device: str = "cpu", which: str = "best") -> tuple[GRUActor, dict[str, Any]]:
     """The trained actor of a checkpoint and the run's config (as a plain dict).
 
@@ -261,15 +275,7 @@ def load_actor(checkpoint_path: str, device: str = "cpu", which: str = "best") -
     """
     if which not in ("best", "last"):
         raise ValueError(f"which={which!r} is invalid; allowed: best | last")
-    from code_torchrl.checkpoint import load_checkpoint
-    from code_torchrl.config import saved_config
-    from code_torchrl.train import make_env
-
-    state = load_checkpoint(checkpoint_path, map_location=device)
-    cfg = saved_config(state["config"])  # a checkpoint written before an option existed still loads
-    cfg.device = device
-    learner = build_learner(cfg, make_env(cfg, 1, 0))
-    learner.load_state_dict(state["learner"])
+    learner, _, state = load_learner(checkpoint_path, device)
     best = state.get("best", {}).get("actor")
     if which == "best" and best is not None:
         learner.actor.load_state_dict(best)
