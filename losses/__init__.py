@@ -1,20 +1,22 @@
 """Credit-assignment objectives as TorchRL ``LossModule``s on padded whole-episode batches.
 
-CoDe and Naive Default (:class:`CoDeLoss`) and the paper's comparison algorithms:
-:class:`MADDPGLoss`, :class:`VDNLoss`, :class:`IQLLoss`, :class:`ShapleyLoss` (SQDDPG)
-and :class:`ComaLoss`.
+:class:`MADDPGLoss` (centralised critic, shared actor) and :class:`CoDeLoss` on top of it
+(CoDe and Naive Default: MADDPG plus a per-agent baseline); the paper's other comparisons
+:class:`VDNLoss`, :class:`IQLLoss` (both :class:`AgentQLoss`), :class:`ShapleyLoss`
+(SQDDPG) and :class:`ComaLoss`. :mod:`.episode` holds the batch layout and the base
+class, :mod:`.ops` the tensor helpers.
 """
 
 from .agent_q import AgentQLoss
 from .code import CoDeLoss
 from .coma import ComaLoss
-from .common import (
-    EpisodeBatch,
-    EpisodeLoss,
+from .episode import EpisodeBatch, EpisodeLoss
+from .iql import IQLLoss
+from .maddpg import MADDPGLoss
+from .ops import (
     agent_features,
     coalition_counterfactuals,
     default_action_variants,
-    epsilon_mixed_probs,
     joint_observation,
     masked_mean,
     masked_std,
@@ -24,8 +26,6 @@ from .common import (
     td_target,
     uniform_action_sampler,
 )
-from .iql import IQLLoss
-from .maddpg import MADDPGLoss
 from .shapley import ShapleyLoss, exact_coalitions, permutation_coalitions, random_permutations
 from .vdn import VDNLoss
 
@@ -42,7 +42,6 @@ __all__ = [
     "agent_features",
     "coalition_counterfactuals",
     "default_action_variants",
-    "epsilon_mixed_probs",
     "exact_coalitions",
     "joint_observation",
     "masked_mean",

@@ -12,11 +12,13 @@ reward, so they share this one implementation and set ``mixer``:
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
+from torchrl.modules import VDNMixer
+from torchrl.objectives.utils import distance_loss
 
-from .common import EpisodeLoss, agent_features, check_loss_args, td_target
+from .episode import EpisodeLoss
+from .ops import agent_features, check_loss_args, td_target
 
 __all__ = ["AgentQLoss"]
 
@@ -92,7 +94,13 @@ class AgentQLoss(EpisodeLoss):
         self.action_penalty = float(action_penalty)
         self.value_loss_type = value_loss
         self.agent_rewards = bool(agent_rewards)
+        # TorchRL's VDN mixer (a sum over the agents), no parameters
+        self.vdn = VDNMixer(n_agents, device="cpu") if mixer == "vdn" else None
         self._init_actor_critic(actor, critic, separate_losses)
+
+    def _mixed(self, q: torch.Tensor) -> torch.Tensor:
+        """``Q_tot [*]`` of per-agent values ``q [*, n]`` through the VDN mixer."""
+        return self.vdn(q.unsqueeze(-1)).squeeze(-1)
 
     def agent_values(self, params, observation: torch.Tensor, action: torch.Tensor, vector: bool = False) -> torch.Tensor:
         """``Q_i(o_i, a_i)`` ``[*, n]`` for ``observation [*, n, *obs_shape]`` and ``action [*, n]``
@@ -116,9 +124,9 @@ class AgentQLoss(EpisodeLoss):
         q_pi = self.agent_values(self._cached_detached_value_params, batch.observation, loc, vec)
 
         if self.mixer == "vdn":
-            pred = q.sum(-1)
-            y = td_target(batch.reward, batch.terminated, q_next.sum(-1), self.gamma)
-            loss_actor = -q_pi.sum(-1).mean()
+            pred = self._mixed(q)
+            y = td_target(batch.reward, batch.terminated, self._mixed(q_next), self.gamma)
+            loss_actor = -self._mixed(q_pi).mean()
         else:
             pred = q
             reward = batch.reward.unsqueeze(-1)
@@ -129,11 +137,7 @@ class AgentQLoss(EpisodeLoss):
                 reward = batch.agent_reward
             y = td_target(reward, batch.terminated.unsqueeze(-1), q_next, self.gamma)
             loss_actor = -q_pi.mean()
-        if self.value_loss_type == "l2":
-            err = (pred - y).pow(2)
-        else:
-            err = F.smooth_l1_loss(pred, y, reduction="none")
-        loss_value = err.mean()
+        loss_value = distance_loss(pred, y, self.value_loss_type).mean()
         if self.action_penalty:
             loss_actor = loss_actor + self.action_penalty * loc.pow(2).mean()
         with torch.no_grad():

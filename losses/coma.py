@@ -16,7 +16,10 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from .common import EpisodeLoss, check_loss_args, epsilon_mixed_probs, pad_valid, td_lambda_targets
+from code_torchrl.models.exploration import epsilon_mixed_probs
+
+from .episode import EpisodeLoss
+from .ops import check_loss_args, pad_valid, td_lambda_targets
 
 __all__ = ["ComaLoss"]
 

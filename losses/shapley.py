@@ -16,11 +16,12 @@ import math
 from collections.abc import Callable
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
+from torchrl.objectives.utils import distance_loss
 
-from .common import EpisodeLoss, check_loss_args, replace_agent_actions, td_target
+from .episode import EpisodeLoss
+from .ops import check_loss_args, replace_agent_actions, td_target
 
 __all__ = [
     "PermutationSampler",
@@ -181,10 +182,7 @@ class ShapleyLoss(EpisodeLoss):
         with torch.no_grad():
             q_next = self.shapley_values(self.target_value_network_params, batch.next_state, next_obs_j, next_loc, coal)
             y = td_target(batch.reward, batch.terminated, q_next.sum(-1), self.gamma)
-        if self.value_loss_type == "l2":
-            loss_value = (q - y).pow(2).mean()
-        else:
-            loss_value = F.smooth_l1_loss(q, y)
+        loss_value = distance_loss(q, y, self.value_loss_type).mean()
 
         variants = replace_agent_actions(loc.detach(), loc)  # row i: a_i <- mu_i with gradient
         q_pi = self.shapley_values(self._cached_detached_value_params, batch.state, obs_j, variants, coal,

@@ -87,13 +87,14 @@ def test_uniform_sampler_per_component_box():
 def test_critic_action_branch_layout():
     n, obs_dim = 3, 8
     scalar = CentralCritic(n, obs_dim, 5)
-    assert scalar.action_branch.weight.shape == (32, 2 * n)  # unchanged for d = 1: checkpoints still load
+    assert scalar.branches[-1].weight.shape == (32, 2 * n)  # unchanged for d = 1: checkpoints still load
     critic = CentralCritic(n, obs_dim, None, action_dim=D2)
-    assert critic.action_branch.weight.shape == (32, (D2 + 1) * n)
+    obs_branch, action_branch = critic.branches
+    assert action_branch.weight.shape == (32, (D2 + 1) * n)
     obs, act = torch.randn(6, n * obs_dim), torch.randn(6, n, D2)
     mask = torch.tensor([1.0, 0.0, 1.0]).expand(6, n)
     a_in = torch.cat([act.reshape(6, -1), mask], -1)  # agent 0's components, agent 1's, ..., then the mask bits
-    emb = torch.cat([F.relu(critic.obs_branch(obs)), F.relu(critic.action_branch(a_in))], -1)
+    emb = torch.cat([F.relu(obs_branch(obs)), F.relu(action_branch(a_in))], -1)
     ref = critic.out(F.relu(critic.joint(emb)))
     torch.testing.assert_close(critic(None, obs, act, mask), ref)
     torch.testing.assert_close(critic(None, obs, act), critic(None, obs, act, torch.ones(6, n)))

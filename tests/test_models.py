@@ -119,8 +119,9 @@ def test_critic_shapes_broadcast_and_concat_equivalence():
     q_ref = critic(s.unsqueeze(-2).expand(E, T, C, S), o.unsqueeze(-2).expand(E, T, C, N * D), a, m)
     torch.testing.assert_close(q, q_ref)
     # explicit concat-then-Linear reference of the architecture
-    h = torch.cat([torch.relu(critic.state_branch(s)), torch.relu(critic.obs_branch(o)),
-                   torch.relu(critic.action_branch(torch.cat([a[:, :, 0], m[:, :, 0]], -1)))], -1)
+    state_branch, obs_branch, action_branch = critic.branches
+    h = torch.cat([torch.relu(state_branch(s)), torch.relu(obs_branch(o)),
+                   torch.relu(action_branch(torch.cat([a[:, :, 0], m[:, :, 0]], -1)))], -1)
     ref = critic.out(torch.relu(critic.joint(h)))
     torch.testing.assert_close(q[:, :, 0], ref, atol=1e-6, rtol=1e-5)
     # the mask bit matters even when the action is 0
@@ -136,8 +137,9 @@ def test_deeper_critic_adds_hidden_layers_and_still_broadcasts():
     a, m = torch.rand(2, 5, 4, N) * 2 - 1, torch.ones(2, 5, 4, N)
     with torch.no_grad():
         q = critic(s.unsqueeze(-2), o.unsqueeze(-2), a, m)
-        h = torch.cat([torch.relu(critic.state_branch(s)), torch.relu(critic.obs_branch(o)),
-                       torch.relu(critic.action_branch(torch.cat([a[:, :, 1], m[:, :, 1]], -1)))], -1)
+        state_branch, obs_branch, action_branch = critic.branches
+        h = torch.cat([torch.relu(state_branch(s)), torch.relu(obs_branch(o)),
+                       torch.relu(action_branch(torch.cat([a[:, :, 1], m[:, :, 1]], -1)))], -1)
         h = torch.relu(critic.joint(h))
         for layer in critic.deeper:
             h = torch.relu(layer(h))
@@ -148,7 +150,7 @@ def test_deeper_critic_adds_hidden_layers_and_still_broadcasts():
 
 def test_critic_without_state():
     critic = CentralCritic(N, 8, None)
-    assert critic.state_branch is None and critic.joint.in_features == 64
+    assert len(critic.branches) == 2 and critic.joint.in_features == 64
     assert critic(None, torch.randn(7, N * 8), torch.zeros(7, N)).shape == (7, 1)
 
 

@@ -1,0 +1,51 @@
+"""Networks of CoDe and the compared algorithms, by role.
+
+* :mod:`.actors` - the shared recurrent actor (continuous, or over heading bins for COMA)
+  and :class:`ActorSpec`, what a checkpoint saves to rebuild it;
+* :mod:`.exploration` - the paper's epsilon mix, COMA's categorical sampler, policies;
+* :mod:`.critics` - the paper's branch layout (:class:`BranchCritic`) and the critics
+  built on it, twin critics (:class:`CriticEnsemble`);
+* :mod:`.features` - ego-frame observation features shared by actors and critics.
+
+Nothing here depends on the objectives in ``code_torchrl.losses``.
+"""
+
+from .actors import ActorSpec, CategoricalGRUActor, GRUActor, GRUActorNet, build_actor, heading_bins
+from .critics import (
+    AgentCritic,
+    BranchCritic,
+    CentralCritic,
+    ComaCritic,
+    CriticEnsemble,
+    ShapleyCritic,
+    agent_one_hot,
+    upgrade_central_critic_keys,
+)
+from .exploration import AnnealedEpsilon, CategoricalExploration, EpsilonMixExploration, epsilon_mixed_probs, make_policy
+from .features import FEATURES, ClosestApproachFeatures, EgoFrameFeatures, make_features
+
+__all__ = [
+    "ActorSpec",
+    "AgentCritic",
+    "AnnealedEpsilon",
+    "BranchCritic",
+    "ClosestApproachFeatures",
+    "CategoricalExploration",
+    "CategoricalGRUActor",
+    "CentralCritic",
+    "ComaCritic",
+    "CriticEnsemble",
+    "EgoFrameFeatures",
+    "EpsilonMixExploration",
+    "FEATURES",
+    "GRUActor",
+    "GRUActorNet",
+    "ShapleyCritic",
+    "agent_one_hot",
+    "build_actor",
+    "epsilon_mixed_probs",
+    "heading_bins",
+    "make_features",
+    "make_policy",
+    "upgrade_central_critic_keys",
+]
