@@ -18,15 +18,17 @@ import torch
 from hydra import compose, initialize_config_module
 
 from code_torchrl.algorithms import build_learner
-from code_torchrl.train import make_collector, make_env
+from code_torchrl.environment import make_env
+from code_torchrl.train import make_collector
 
 
 def measure(env_name: str, num_envs: int, workers: int, batches: int) -> tuple[float, float]:
     with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
         cfg = compose("config", overrides=[f"env={env_name}", f"train.num_envs={num_envs}",
                                            f"train.collector_workers={workers}", "run_dir=/tmp/unused"])
-    learner = build_learner(cfg, make_env(cfg, num_envs, cfg.seed))
-    env = make_env(cfg, num_envs, cfg.seed, learner.actor)
+    env = make_env(cfg, num_envs, cfg.seed)
+    learner = build_learner(cfg, env)
+    env.append_transform(learner.actor.make_primer())
     collector = make_collector(cfg, env, learner)
     batches_iter = iter(collector)
     next(batches_iter)  # start-up (worker processes, first resets) is not timed

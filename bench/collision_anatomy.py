@@ -17,10 +17,10 @@ from collections import Counter
 
 import torch
 
-from code_torchrl.algorithms import load_actor
 from code_torchrl.config import saved_config
+from code_torchrl.environment import make_env
 from code_torchrl.models import make_policy
-from code_torchrl.train import make_env
+from code_torchrl.trained_actor import load_actor
 
 
 def anatomy(checkpoint: str, episodes: int, seed: int, lookback: int, which: str) -> dict:

@@ -20,9 +20,9 @@ import sys
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from code_torchrl.algorithms import load_learner
+from code_torchrl.environment import make_env
 from code_torchrl.models import make_policy
-from code_torchrl.train import make_env
+from code_torchrl.trained_actor import load_learner
 
 OUTCOMES = ("collision", "success", "other")  # other: timeout or an exit of the arena
 

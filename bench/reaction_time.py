@@ -34,23 +34,22 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from code_torchrl.envs import SwarmAvoidanceEnv  # noqa: E402
 from code_torchrl.evaluate import cpu_model  # noqa: E402
 from code_torchrl.export import OnboardActor, export_onnx, export_torchscript, load_torchscript, onnx_session  # noqa: E402
 from code_torchrl.models import GRUActor  # noqa: E402
 from code_torchrl.planners import ActorPolicy, E2CoopPolicy  # noqa: E402
+from code_torchrl.trained_actor import load_actor  # noqa: E402
 
 HEADING = "## Reaction time"
 
 
 def make_env(n: int, m: int, batch: int, seed: int, actor=None):
-    from torchrl.envs import Compose, InitTracker, TransformedEnv
-
-    from code_torchrl.envs import SwarmAvoidanceEnv
-
     transforms = [InitTracker()] + ([actor.make_primer()] if actor is not None else [])
     return TransformedEnv(SwarmAvoidanceEnv(n, m, batch_size=batch, seed=seed), Compose(*transforms))
 
@@ -156,8 +155,6 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
 
     if args.checkpoint:
-        from code_torchrl.algorithms import load_actor
-
         actor, config = load_actor(args.checkpoint)
         if (config["env"]["n_uavs"], config["env"]["n_obstacles"]) != (3, 2):
             sys.exit(f"reaction_time: error: the benchmark runs 3U2O; {args.checkpoint} is a "

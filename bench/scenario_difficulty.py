@@ -36,7 +36,7 @@ import code_torchrl.conf
 from code_torchrl.config import register_configs
 from code_torchrl.envs import SwarmAvoidanceEnv
 from code_torchrl.models import EpsilonMixExploration
-from code_torchrl.train import env_kwargs
+from code_torchrl.environment import env_kwargs
 
 PRESETS = Path(code_torchrl.conf.__file__).parent / "env"
 POLICIES = ("straight", "explore")

@@ -18,23 +18,19 @@ from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer
 
 MASK_KEY = ("collector", "mask")
 
-# what the losses read; observations of the running step's sensors, metrics and ids stay out
-DEFAULT_KEYS: tuple[NestedKey, ...] = (
-    ("agents", "observation"), ("agents", "action"), "state", "is_init", MASK_KEY,
-    ("next", "agents", "observation"), ("next", "agents", "reward"), ("next", "state"),
-    ("next", "done"), ("next", "terminated"), ("next", "truncated"),
-)
-
 
 class EpisodeReplayBuffer:
-    """A replay buffer of padded episodes ``[capacity, horizon]``."""
+    """A replay buffer of padded episodes ``[capacity, horizon]`` holding ``keys`` only.
+
+    ``keys`` are what the loss reads (``loss.in_keys``): sensors, metrics and ids stay out.
+    """
 
     def __init__(
         self,
         capacity: int,
         horizon: int,
         batch_episodes: int,
-        keys: Iterable[NestedKey] = DEFAULT_KEYS,
+        keys: Iterable[NestedKey],
         device: torch.device | str = "cpu",
     ) -> None:
         self.horizon = horizon
@@ -76,5 +72,6 @@ class EpisodeReplayBuffer:
             self.buffer.load_state_dict(state)
             return
         if state["filled"]:
-            self.buffer.extend(TensorDict(state["rows"], batch_size=[state["filled"], self.horizon]))
+            rows = TensorDict(state["rows"], batch_size=[state["filled"], self.horizon])
+            self.buffer.extend(rows.select(*self.keys, strict=False))  # earlier buffers kept keys no loss reads
         self.buffer._writer.load_state_dict(state["writer"])

@@ -1,21 +1,26 @@
 """Structured configs of the training application.
 
 The dataclasses are Hydra's schema: a YAML file or a command-line override with an
-unknown key or a wrong type fails during composition. ``validate`` then checks ranges
-and choices, so a bad value stops the run in one line before any work is done.
+unknown key or a wrong type fails during composition. The ``algo`` node is the chosen
+algorithm's own dataclass (``code_torchrl.algorithms``), so it has that algorithm's keys
+only. ``validate`` then checks ranges and choices, so a bad value stops the run in one
+line before any work is done.
 """
 from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
+import torch
 from hydra.core.config_store import ConfigStore
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, OmegaConf
 
-ALGORITHMS = ("code", "naive_default", "maddpg", "vdn", "iql", "shapley", "coma")
-FEATURES = ("raw", "ego", "ego_approach")  # code_torchrl.models.FEATURES (kept here so configs load without torch)
+from code_torchrl.algorithms import ALGORITHMS, AlgoConfig, ExplorationConfig, algo_config
+from code_torchrl.errors import ConfigError
+from code_torchrl.errors import check as _check
+
 LOGGERS = ("tensorboard", "csv")  # TorchRL loggers that write to the run folder (the project stays wandb-free)
 
 
@@ -62,67 +67,6 @@ class EnvConfig:
 
 
 @dataclass
-class AlgoConfig:
-    """One schema for every algorithm; each ``conf/algo/*.yaml`` sets what it uses."""
-
-    name: str = "code"
-    # CoDe / Naive Default
-    baseline: str = "counterfactual"
-    # "dpg" learns far better here (docs/results.md); it makes the baseline a diagnostic only
-    actor_update: str = "dpg"
-    num_samples: int = 10
-    sigma: float = 0.2
-    normalize_advantage: bool = True  # stochastic actor update only (with dpg it would only rescale)
-    # TD3's stabilisers for the centralised-critic learners (code, naive_default, maddpg);
-    # the paper has none of them (conf/experiment/*.yaml of its reproduction switch them off)
-    target_actor: bool = True
-    twin_critic: bool = True
-    target_noise: float = 0.2
-    target_noise_clip: float = 0.5
-    lambda_return: float = 0.0  # critic targets: 0 = one-step TD (the paper), else lambda-returns
-    greedy_pull: float = 0.0  # dpg: pull the actor toward its best sampled action (CoDeLoss)
-    # under dpg the baseline does not enter the gradient: it is computed (and logged) on every
-    # k-th update only; the stochastic update computes it on every update
-    baseline_every: int = 10
-    # shared by all
-    gamma: float = 0.99
-    tau: float = 0.01
-    actor_lr: float = 5e-4
-    critic_lr: float = 1e-3
-    grad_clip: float = 10.0
-    batch_episodes: int = 32
-    updates_per_episode: float = 1.0
-    buffer_episodes: int = 5000
-    action_penalty: float = 0.0
-    hidden: int = 32
-    # actor input: "raw" = the flattened world-frame observation (the paper's array);
-    # "ego" = the same vectors in the UAV's heading frame plus the way to its target
-    actor_features: str = "ego"
-    critic_features: str = "ego"  # the same choice for each agent's part of the critic's joint observation
-    critic_hidden: int = 256
-    critic_depth: int = 1  # ReLU layers after the branches of the centralised critic (the paper: 1)
-    critic_branch: int = 32  # width of each input branch of the centralised critic (the paper: 32)
-    # Shapley Q
-    num_permutations: int = 5
-    exact_shapley: bool = False
-    # COMA (on-policy)
-    n_bins: int = 11
-    td_lambda: float = 0.8
-    target_update_every: int = 200
-    entropy_coef: float = 0.0
-
-
-@dataclass
-class ExplorationConfig:
-    """a = π(o)(1-ε) + N(0, noise_std)·ε, ε annealed exponentially per collected episode."""
-
-    eps_start: float = 1.0
-    eps_end: float = 0.1
-    anneal_episodes: int = 2000  # the paper anneals over 12000 episodes of a much longer run
-    noise_std: float = 0.5
-
-
-@dataclass
 class TrainConfig:
     episodes: int = 3000  # CoDe reaches 95 % success on 2U1O within it (docs/results.md)
     num_envs: int = 16
@@ -149,7 +93,7 @@ class TrainConfig:
 @dataclass
 class Config:
     env: EnvConfig = field(default_factory=EnvConfig)
-    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    algo: Any = MISSING  # the chosen algorithm's dataclass (conf/algo/<name>.yaml extends its <name>_schema)
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     reward: str = "ave"
@@ -159,20 +103,39 @@ class Config:
     run_dir: str = "."
 
 
-#: What a run saved before an option existed was trained with, where the option's default differs.
+#: What a run saved before an option existed was trained with, where the option's default differs
+#: (an ``algo`` entry applies to the algorithms that have the option).
 PRE_OPTION_VALUES: dict[str, dict[str, Any]] = {
     "algo": {"target_actor": False, "twin_critic": False, "target_noise": 0.0, "baseline_every": 1},
 }
 
 
-def _pre_option_defaults() -> Any:
-    """The schema with the values a run saved before a changed default was trained with."""
-    return OmegaConf.merge(OmegaConf.structured(Config), PRE_OPTION_VALUES)
+def _saved_algorithm(saved: Mapping[str, Any]) -> type[AlgoConfig]:
+    name = (saved.get("algo") or {}).get("name")
+    if name not in ALGORITHMS:
+        raise ConfigError(f"algo.name={name!r} of the saved run is invalid; allowed: {' | '.join(sorted(ALGORITHMS))}")
+    return ALGORITHMS[name]
+
+
+def _only_options_of(cls: type[AlgoConfig], values: Mapping[str, Any]) -> dict[str, Any]:
+    """``values`` with an ``algo`` node cut to ``cls``'s options: runs saved before each algorithm
+    had its own config stored every algorithm's keys."""
+    names = {f.name for f in fields(cls)}
+    out = dict(values)
+    if "algo" in out:
+        out["algo"] = {key: value for key, value in out["algo"].items() if key in names}
+    return out
+
+
+def _pre_option_defaults(cls: type[AlgoConfig]) -> Any:
+    """The schema of ``cls``'s runs with the values a run saved before a changed default was trained with."""
+    return OmegaConf.merge(OmegaConf.structured(Config(algo=cls())), _only_options_of(cls, PRE_OPTION_VALUES))
 
 
 def saved_config(saved: dict[str, Any]) -> Any:
-    """A run's saved config on the schema: keys it lacks get the values it was trained with."""
-    return OmegaConf.merge(_pre_option_defaults(), saved)
+    """A run's saved config on its algorithm's schema: keys it lacks get the values it was trained with."""
+    cls = _saved_algorithm(saved)
+    return OmegaConf.merge(_pre_option_defaults(cls), _only_options_of(cls, saved))
 
 
 # Keys that set how long a run goes on or how it is run, not what it learns: a run folder
@@ -212,7 +175,8 @@ def comparable_saved(saved: Any) -> dict[str, Any]:
     """:func:`comparable` of a saved config, a key it lacks (a run made before the key existed)
     taken at the value the run was trained with (:func:`saved_config`): its schema default,
     or the earlier behaviour where the default has changed since (``PRE_OPTION_VALUES``)."""
-    return {**comparable(_pre_option_defaults()), **comparable(saved)}
+    cls = _saved_algorithm(saved)
+    return {**comparable(_pre_option_defaults(cls)), **comparable(_only_options_of(cls, saved))}
 
 
 def config_diff(saved: Any, requested: Any) -> list[str]:
@@ -235,26 +199,16 @@ def _config_hash_resolver(*, _root_: DictConfig) -> str:
 
 def register_configs() -> None:
     """Register the schema so ``conf/config.yaml`` can extend it (``defaults: [schema]``), and
-    the ``${code_config_hash:}`` resolver that makes multirun folders unique per config."""
+    the ``${code_config_hash:}`` resolver that makes multirun folders unique per config (each
+    algorithm's ``algo/<name>_schema`` is stored when it registers)."""
     cs = ConfigStore.instance()
     cs.store(name="schema", node=Config)
     if not OmegaConf.has_resolver("code_config_hash"):
         OmegaConf.register_new_resolver("code_config_hash", _config_hash_resolver)
 
 
-class ConfigError(ValueError):
-    """A configuration value outside what is allowed (reported in one line)."""
-
-
-def _check(ok: bool, key: str, value: Any, allowed: str) -> None:
-    if not ok:
-        raise ConfigError(f"{key}={value!r} is invalid; allowed: {allowed}")
-
-
 def check_device(device: str, key: str = "device") -> None:
     """``device`` must name a device this torch build can use (a CPU-only torch has no ``cuda``)."""
-    import torch
-
     _check(device == "cpu" or device.startswith("cuda"), key, device, "cpu | cuda | cuda:N")
     if device.startswith("cuda"):
         index = device.partition(":")[2]
@@ -268,45 +222,30 @@ def validate(cfg: Any) -> None:
     """Check choices and ranges that types alone cannot express.
 
     Environment values (the reward mode ``reward`` too) are checked by ``SwarmAvoidanceEnv``
-    itself when the app builds it, still before any work; they are not repeated here.
+    itself when the app builds it, still before any work; they are not repeated here. The
+    algorithm's own values are checked by its config's ``check``.
     """
-    _check(cfg.algo.name in ALGORITHMS, "algo.name", cfg.algo.name, " | ".join(ALGORITHMS))
-    _check(cfg.algo.baseline in ("counterfactual", "default_action"), "algo.baseline", cfg.algo.baseline, "counterfactual | default_action")
-    for key in ("actor_features", "critic_features"):
-        _check(getattr(cfg.algo, key) in FEATURES, f"algo.{key}", getattr(cfg.algo, key), " | ".join(FEATURES))
-    _check(cfg.algo.actor_update in ("dpg", "stochastic"), "algo.actor_update", cfg.algo.actor_update, "dpg | stochastic")
+    _check(cfg.algo.name in ALGORITHMS, "algo.name", cfg.algo.name, " | ".join(sorted(ALGORITHMS)))
+    schema = OmegaConf.get_type(cfg.algo) if isinstance(cfg.algo, DictConfig) else None
+    if schema in ALGORITHMS.values() and schema is not ALGORITHMS[cfg.algo.name]:
+        _check(False, "algo.name", cfg.algo.name, f"{schema.name!r} (another algorithm is chosen with algo=<name>)")
+    algo_config(cfg.algo).check()
     check_device(cfg.device)
     _check(cfg.logger in LOGGERS, "logger", cfg.logger, " | ".join(LOGGERS))
     positive = {
-        "algo.num_samples": cfg.algo.num_samples, "algo.batch_episodes": cfg.algo.batch_episodes,
-        "algo.buffer_episodes": cfg.algo.buffer_episodes, "algo.actor_lr": cfg.algo.actor_lr,
-        "algo.critic_lr": cfg.algo.critic_lr, "algo.grad_clip": cfg.algo.grad_clip, "algo.sigma": cfg.algo.sigma,
-        "algo.num_permutations": cfg.algo.num_permutations, "algo.n_bins": cfg.algo.n_bins - 1,
         "train.episodes": cfg.train.episodes, "train.num_envs": cfg.train.num_envs,
         "train.eval_every": cfg.train.eval_every, "train.eval_episodes": cfg.train.eval_episodes,
         "train.checkpoint_every": cfg.train.checkpoint_every, "train.threads": cfg.train.threads,
         "exploration.anneal_episodes": cfg.exploration.anneal_episodes,
     }
     for key, value in positive.items():
-        _check(value > 0, key, value if key != "algo.n_bins" else cfg.algo.n_bins, "> 0" if key != "algo.n_bins" else ">= 2")
-    _check(0.0 <= cfg.algo.gamma < 1.0, "algo.gamma", cfg.algo.gamma, "[0, 1)")
-    _check(0.0 < cfg.algo.tau <= 1.0, "algo.tau", cfg.algo.tau, "(0, 1]")
-    _check(0.0 <= cfg.algo.td_lambda <= 1.0, "algo.td_lambda", cfg.algo.td_lambda, "[0, 1]")
-    _check(cfg.algo.updates_per_episode >= 0, "algo.updates_per_episode", cfg.algo.updates_per_episode, ">= 0")
+        _check(value > 0, key, value, "> 0")
     _check(0.0 <= cfg.exploration.eps_end <= cfg.exploration.eps_start <= 1.0, "exploration.eps_start/eps_end",
            (cfg.exploration.eps_start, cfg.exploration.eps_end), "0 <= eps_end <= eps_start <= 1")
     _check(cfg.exploration.noise_std >= 0, "exploration.noise_std", cfg.exploration.noise_std, ">= 0")
     _check(cfg.train.collector_workers >= 0 and (cfg.train.collector_workers == 0 or cfg.train.num_envs % cfg.train.collector_workers == 0),
            "train.collector_workers", cfg.train.collector_workers, ">= 0 and dividing train.num_envs")
-    _check(cfg.algo.baseline_every >= 1, "algo.baseline_every", cfg.algo.baseline_every, ">= 1")
-    _check(0.0 <= cfg.algo.lambda_return <= 1.0, "algo.lambda_return", cfg.algo.lambda_return, "[0, 1]")
     _check(cfg.train.safety_margin >= 0.0, "train.safety_margin", cfg.train.safety_margin, "a float >= 0 (metres)")
-    _check(cfg.algo.critic_depth >= 1, "algo.critic_depth", cfg.algo.critic_depth, "an int >= 1")
-    _check(cfg.algo.greedy_pull >= 0.0, "algo.greedy_pull", cfg.algo.greedy_pull, "a float >= 0")
-    _check(not cfg.algo.greedy_pull or cfg.algo.actor_update == "dpg", "algo.greedy_pull", cfg.algo.greedy_pull,
-           "0 unless algo.actor_update=dpg")
-    _check(cfg.algo.target_noise >= 0, "algo.target_noise", cfg.algo.target_noise, ">= 0 (0 = no smoothing)")
-    _check(cfg.algo.target_noise_clip > 0, "algo.target_noise_clip", cfg.algo.target_noise_clip, "> 0")
     _check(cfg.train.warmup_episodes >= 0, "train.warmup_episodes", cfg.train.warmup_episodes, ">= 0")
     _check(cfg.train.time_budget_s >= 0, "train.time_budget_s", cfg.train.time_budget_s, ">= 0 (0 = no limit)")
     _check(not (cfg.train.resume and cfg.train.overwrite), "train.resume/overwrite", (True, True), "at most one of them true")

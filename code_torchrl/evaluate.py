@@ -34,17 +34,23 @@ import os
 import platform
 import sys
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, Optional
 
 import hydra
 import torch
 from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
+from code_torchrl.checkpoint import load_checkpoint
 from code_torchrl.config import ConfigError, EnvConfig, check_device
+from code_torchrl.environment import make_env
+from code_torchrl.evaluation import run_episodes
 from code_torchrl.planners import PLANNERS, ActorPolicy, Policy, make_planner
+from code_torchrl.runfolder import remove_if_empty
 
 PAPER_TABLE2 = {
     "E2Coop (paper)": {"reaction_s": "0.48 ± 0.05", "energy": "134.88 ± 8.3", "d_u2o": "38.70", "d_u2u": "40.31", "collision": "0"},
@@ -139,8 +145,6 @@ class FigureConfig:
 
 def config_group_options(group: str) -> str:
     """The options of a config group in ``conf/`` (``2u1o, 3u2o, ...``), for the ``--help`` text."""
-    from importlib import resources
-
     names = (p.name.removesuffix(".yaml") for p in resources.files("code_torchrl.conf").joinpath(group).iterdir())
     return ", ".join(sorted(name for name in names if not name.startswith("_") and name != "__init__.py"))
 
@@ -169,8 +173,6 @@ def scenario_name(n_uavs: int, n_obstacles: int) -> str:
 
 def check_checkpoint(path: str, n_uavs: int, n_obstacles: int) -> dict[str, Any]:
     """The checkpoint's config; :class:`EvalError` if missing or trained on another scenario."""
-    from code_torchrl.checkpoint import load_checkpoint
-
     p = Path(path)
     if not p.is_file():
         raise EvalError(
@@ -215,7 +217,7 @@ def check_policies(cfg: Any) -> None:
             check_checkpoint(spec, cfg.env.n_uavs, cfg.env.n_obstacles)
         elif spec == "orca":
             try:
-                import rvo2  # noqa: F401
+                import rvo2  # noqa: F401  (the optional orca extra: only checked for when asked for)
             except ImportError:
                 raise EvalError("policy 'orca' needs the RVO2 library: pip install -c constraints.txt -e '.[orca]'") from None
     if cfg.episodes < 1 or cfg.batch_envs < 1 or cfg.threads < 1:
@@ -243,8 +245,7 @@ def check_out_dir(out_dir: str) -> None:
 
 
 def make_eval_env(cfg: Any, batch: int, seed: int, policy: Policy, record: bool = False):
-    from code_torchrl.train import make_env
-
+    """The scenario of ``cfg`` for ``policy`` (with its recurrent state if it is a trained actor)."""
     actor = policy.actor if isinstance(policy, ActorPolicy) else None
     env = make_env(cfg, batch, seed, actor)
     env.base_env.record_trajectories = record
@@ -261,8 +262,6 @@ def _mean_std(x: torch.Tensor) -> tuple[float, float]:
 
 def evaluate_policy(cfg: Any, spec: str, bar: tqdm | None = None) -> tuple[str, dict[str, Any]]:
     """Run one policy on ``cfg.episodes`` seeded episodes; returns (label, summary)."""
-    from code_torchrl.evaluation import run_episodes
-
     policy = build_policy(spec, cfg)
     E, chunk = int(cfg.episodes), int(cfg.batch_envs)
     parts: list[dict[str, torch.Tensor]] = []
@@ -411,10 +410,6 @@ def run_evaluation(cfg: Any) -> dict[str, Any]:
 @hydra.main(version_base="1.3", config_path="pkg://code_torchrl.conf", config_name="eval")
 def main(cfg: DictConfig) -> None:
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    from hydra.core.hydra_config import HydraConfig
-
-    from code_torchrl.runfolder import remove_if_empty
-
     try:
         payload = run_evaluation(cfg)
     except (EvalError, ValueError, FileNotFoundError, RuntimeError, OSError) as err:

@@ -8,12 +8,16 @@ identical scenarios.
 from __future__ import annotations
 
 import math
+import time
 from typing import Callable
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+from code_torchrl.environment import base_env
+from code_torchrl.envs.physics import swept_distance
 
 
 def first_done_metrics(rollout: TensorDictBase) -> TensorDictBase:
@@ -57,8 +61,6 @@ def _pair_min_distances(env, before_uav: torch.Tensor, before_obs: torch.Tensor,
     swept-segment geometry as the environment's collision check); pairs with a UAV that
     had already arrived are left out, as in the environment.
     """
-    from code_torchrl.envs.physics import swept_distance
-
     dt = env.dt
     v_u = (env.uav_pos - before_uav) / dt
     v_o = (env.obs_pos - before_obs) / dt
@@ -97,12 +99,6 @@ def run_episodes(env: EnvBase, policy, seed: int, max_steps: int, *, progress=No
     produced by each call = envs × UAVs) and ``planned`` ``[T]`` (decisions that needed
     planning, from ``policy.last_planned`` when the policy reports it).
     """
-    import time
-
-    from torchrl.envs.utils import step_mdp
-
-    from code_torchrl.planners.base import base_env
-
     base = base_env(env)
     env.set_seed(seed)
     td = env.reset()

@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from code_torchrl.models import GRUActor
+from code_torchrl.trained_actor import load_actor
 
 INPUT_NAMES = ["observation", "hidden"]
 OUTPUT_NAMES = ["action", "next_hidden"]
@@ -103,7 +104,7 @@ def load_torchscript(path: str | Path) -> torch.jit.ScriptModule:
 
 def onnx_session(path: str | Path, threads: int = 1):
     """An onnxruntime CPU session with ``threads`` intra-op threads (1 = one onboard core)."""
-    import onnxruntime as ort
+    import onnxruntime as ort  # the optional deploy extra: needed only to run the ONNX file
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = int(threads)
@@ -124,8 +125,6 @@ def run_onnx(session, observation, hidden) -> tuple[np.ndarray, np.ndarray]:
 
 def export_checkpoint(checkpoint: str | Path, out_dir: str | Path) -> dict[str, Path]:
     """Load a checkpoint's actor and write ``actor.pt`` (TorchScript) and ``actor.onnx``."""
-    from code_torchrl.algorithms import load_actor
-
     actor, _ = load_actor(str(checkpoint))
     out = Path(out_dir)
     return {"torchscript": export_torchscript(actor, out / "actor.pt"), "onnx": export_onnx(actor, out / "actor.onnx")}

@@ -18,9 +18,14 @@ from pathlib import Path
 from typing import Any
 
 import hydra
+import imageio.v2 as imageio
+import matplotlib
 import numpy as np
 import torch
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle, Patch
 from omegaconf import DictConfig
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from code_torchrl.evaluate import EvalError, build_policy, check_policies, make_eval_env
 from code_torchrl.planners import Policy
@@ -46,8 +51,6 @@ class Episode:
 @torch.no_grad()
 def record_episode(cfg: Any, policy: Policy, seed: int, label: str | None = None) -> Episode:
     """Run ``policy`` on the first episode of ``seed`` (one environment) and keep its positions."""
-    from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
-
     env = make_eval_env(cfg, 1, seed, policy, record=True)
     base = env.base_env
     env.set_seed(seed)
@@ -89,9 +92,6 @@ def view_box(episodes: list[Episode], margin: float = 25.0) -> tuple[float, floa
 
 def legend_handles(n_uavs: int) -> list:
     """Proxy artists for one figure legend: each UAV's colour, obstacles, targets, planned paths, safety discs."""
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
-
     uavs = [Line2D([], [], color=UAV_COLOURS[i % len(UAV_COLOURS)], ls="--", marker="o", ms=3, label=f"UAV {i + 1} (flown)")
             for i in range(n_uavs)]
     return uavs + [
@@ -109,8 +109,6 @@ def _legend_below(fig, n_uavs: int) -> None:
 
 def draw_scene(ax, ep: Episode, step: int, box: tuple[float, float, float, float] | None = None) -> None:
     """The scene of ``ep`` at ``step`` on a matplotlib axis: paths, trajectories so far, objects."""
-    from matplotlib.patches import Circle
-
     step = int(min(max(step, 0), len(ep.uav_pos) - 1))
     W, L = ep.arena
     x0, x1, y0, y1 = box if box is not None else (0.0, W, 0.0, L)
@@ -143,9 +141,7 @@ def draw_scene(ax, ep: Episode, step: int, box: tuple[float, float, float, float
 
 def save_figure(episodes: list[Episode], times: list[float], path: str | Path, zoom: bool = True) -> Path:
     """PNG: one row per episode, one column per time (``zoom``: crop to where things happen)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
+    matplotlib.use("Agg")  # headless; chosen before pyplot loads, so pyplot is imported here
     import matplotlib.pyplot as plt
 
     rows, cols = len(episodes), len(times)
@@ -164,10 +160,7 @@ def save_figure(episodes: list[Episode], times: list[float], path: str | Path, z
 
 def save_gif(episodes: list[Episode], path: str | Path, fps: int = 4, zoom: bool = True) -> Path:
     """Animated GIF of all steps, the episodes side by side (a finished one holds its last frame)."""
-    import imageio.v2 as imageio
-    import matplotlib
-
-    matplotlib.use("Agg")
+    matplotlib.use("Agg")  # headless; chosen before pyplot loads, so pyplot is imported here
     import matplotlib.pyplot as plt
 
     steps = max(len(ep.uav_pos) for ep in episodes)

@@ -27,11 +27,17 @@ import json
 import math
 import statistics
 import sys
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import matplotlib
 import numpy as np
+import yaml
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from code_torchrl.config import comparable_saved
 
 REWARD_TAG = "train/episode_reward"
 ALGO_ORDER = ("code", "naive_default", "maddpg", "vdn", "coma", "shapley", "iql")
@@ -68,8 +74,6 @@ class Run:
 
 def read_scalars(tb_dir: Path, tag: str) -> list[float]:
     """Values of ``tag`` from all event files below ``tb_dir``, ordered by step."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
     points: dict[int, float] = {}
     for path in sorted(tb_dir.rglob("events.out.tfevents.*")):
         acc = EventAccumulator(str(path), size_guidance={"scalars": 0})
@@ -101,8 +105,6 @@ def read_run_scalars(run_dir: Path, tag: str) -> list[float]:
 
 def _run_of(run_dir: Path, cfg_path: Path) -> Run:
     """The run described by ``config.yaml``; ``ValueError`` naming what is wrong with it."""
-    import yaml
-
     try:
         cfg = yaml.safe_load(cfg_path.read_text())
     except yaml.YAMLError as err:
@@ -194,8 +196,6 @@ def _cells(runs: list[Run]) -> dict[tuple, list[Run]]:
 
 def pooled_config_differences(runs: list[Run]) -> list[str]:
     """One line per table cell whose seeds were run with different settings (seed and budget keys aside)."""
-    from code_torchrl.config import comparable_saved
-
     lines = []
     for (group, algo), chosen in sorted(_cells(runs).items()):
         configs = [comparable_saved({k: v for k, v in r.config.items() if k != "seed"}) for r in chosen]
@@ -213,7 +213,7 @@ STATS_MISSING = ("IQM and bootstrap CIs left out: they need rliable, "
 def has_rliable() -> bool:
     """Whether rliable imports (the ``stats`` extra; it also fails to import beside pandas 3)."""
     try:
-        import rliable.library  # noqa: F401
+        import rliable.library  # noqa: F401  (the optional stats extra)
     except (ImportError, TypeError):
         return False
     return True
@@ -224,9 +224,7 @@ def iqm_ci(values: list[float], reps: int = 2000, seed: int = 0) -> tuple[float,
     resamples from a fixed seed, so the report is reproducible); ``None`` without rliable."""
     if not has_rliable():
         return None
-    import warnings
-
-    from rliable import library, metrics
+    from rliable import library, metrics  # the optional stats extra, present (has_rliable)
 
     scores = {"cell": np.asarray(values, dtype=float).reshape(-1, 1)}  # runs x tasks, one task per cell
     with warnings.catch_warnings():  # arch deprecates the RandomState that rliable passes on
@@ -328,9 +326,7 @@ CURVE_LEGEND = "line: mean over seeds; band: ± 1 std across seeds"
 
 def learning_curves(runs: list[Run], window: int, out: Path) -> list[tuple[tuple[str, str], str, int]]:
     """Draw the curves; returns ``(setting, legend label, points)`` of each line drawn."""
-    import matplotlib
-
-    matplotlib.use("Agg")
+    matplotlib.use("Agg")  # headless; chosen before pyplot loads, so pyplot is imported here
     import matplotlib.pyplot as plt
 
     groups = sorted({r.group for r in runs if r.rewards})

@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import functools
 import logging
 import math
+import os
 import sys
 import time
 from collections import deque
@@ -26,18 +28,20 @@ from typing import Any
 
 import hydra
 import torch
+from hydra.errors import ConfigCompositionException
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
-from torchrl.envs import Compose, InitTracker, TransformedEnv
+from torchrl.envs import TransformedEnv
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
-from code_torchrl.algorithms import Learner, build_learner
+from code_torchrl.algorithms import ALGORITHMS, ExplorationConfig, Learner, TaskSpec, algo_config
 from code_torchrl.buffer import MASK_KEY, EpisodeReplayBuffer
 from code_torchrl.checkpoint import load_checkpoint, save_checkpoint, save_json
 from code_torchrl.config import ConfigError, register_configs, validate
-from code_torchrl.envs import SwarmAvoidanceEnv
+from code_torchrl.environment import make_env
 from code_torchrl.evaluation import evaluate, summarise
 from code_torchrl.runfolder import CHECKPOINT, LEGACY_BUFFER, SUMMARY, RunFolder, buffer_name, remove_if_empty
 
@@ -51,23 +55,6 @@ HPARAM_METRICS = {
 }
 
 register_configs()
-
-
-def env_kwargs(cfg: Any) -> dict[str, Any]:
-    """``SwarmAvoidanceEnv`` keyword arguments of the scenario ``cfg.env`` (the reward mode is ``cfg.reward``)."""
-    kwargs = OmegaConf.to_container(cfg.env, resolve=True) if isinstance(cfg.env, DictConfig) else dict(cfg.env)
-    kwargs.pop("name", None)
-    kwargs["meet_time"] = tuple(kwargs["meet_time"])
-    return kwargs
-
-
-def make_env(cfg: Any, batch_size: int, seed: int, actor=None) -> TransformedEnv:
-    """The scenario of ``cfg.env`` with ``cfg.reward``, plus the recurrent actor's transforms."""
-    base = SwarmAvoidanceEnv(batch_size=batch_size, reward=cfg.reward, device=cfg.device, seed=seed, **env_kwargs(cfg))
-    transforms = [InitTracker()]
-    if actor is not None:
-        transforms.append(actor.make_primer())
-    return TransformedEnv(base, Compose(*transforms))
 
 
 def with_safety_margin(cfg: DictConfig) -> DictConfig:
@@ -147,14 +134,19 @@ class Trainer:
         self.folder = folder
         torch.manual_seed(cfg.seed)
         torch.set_num_threads(cfg.train.threads)
-        probe = make_env(cfg, cfg.train.num_envs, cfg.seed)  # checks the env values
-        self.learner: Learner = build_learner(cfg, probe)
-        self.env = make_env(with_safety_margin(cfg), cfg.train.num_envs, cfg.seed, self.learner.actor)
+        # the training episodes (train.safety_margin widens their collision distances); checks the env values
+        self.env = make_env(with_safety_margin(cfg), cfg.train.num_envs, cfg.seed)
+        algo, task = algo_config(cfg.algo), TaskSpec.of(self.env)
+        self.actor_spec = algo.actor_spec(task)
+        self.learner: Learner = algo.build(task, ExplorationConfig(**cfg.exploration))
+        self.env.append_transform(self.learner.actor.make_primer())
         # periodic evaluations (and the choice of the best actor) use validation seeds;
         # the held-back test seeds are used once, for the final report of the chosen actor
         self.val_env = make_env(cfg, cfg.train.eval_episodes, cfg.train.validation_seed, self.learner.actor)
         self.test_env = make_env(cfg, cfg.train.eval_episodes, cfg.train.eval_seed, self.learner.actor)
-        self.buffer = EpisodeReplayBuffer(cfg.algo.buffer_episodes, cfg.env.max_steps, cfg.algo.batch_episodes, device=cfg.device)
+        self.buffer = None if self.learner.on_policy else EpisodeReplayBuffer(
+            cfg.algo.buffer_episodes, cfg.env.max_steps, cfg.algo.batch_episodes, keys=self.learner.loss.in_keys,
+            device=cfg.device)
         self.episodes = 0
         self.updates = 0
         self.update_credit = 0.0
@@ -186,7 +178,7 @@ class Trainer:
             buffer_file = buffer_name(self.episodes)
             save_checkpoint(self.run_dir / buffer_file, {"buffer": self.buffer.state_dict(), "episodes": self.episodes})
         save_checkpoint(self.checkpoint_path, {
-            "format": 2,
+            "format": 3,
             "config": OmegaConf.to_container(self.cfg, resolve=True),
             "learner": self.learner.state_dict(),
             "buffer_file": buffer_file,
@@ -196,7 +188,7 @@ class Trainer:
             "first_success": dict(self.first_success),
             "best": dict(self.best),
             "rng": {"torch": torch.get_rng_state(), "env": base.rng.get_state()},
-            "actor_spec": {"n_uavs": base.n_uavs, "n_obstacles": base.n_obstacles, "obs_shape": list(base.observation_spec["agents", "observation"].shape[2:])},
+            "actor_spec": dataclasses.asdict(self.actor_spec),  # code_torchrl.trained_actor rebuilds the actor from it
         })
         self.folder.remove_stale(keep=buffer_file)
         (self.run_dir / LEGACY_BUFFER).unlink(missing_ok=True)
@@ -441,7 +433,8 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 
 
 @hydra.main(version_base="1.3", config_path="pkg://code_torchrl.conf", config_name="config")
-def main(cfg: DictConfig) -> dict[str, Any]:
+def app(cfg: DictConfig) -> dict[str, Any]:
+    """The Hydra application: validate, build, train, report."""
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     try:
         trainer = prepare(cfg)
@@ -468,6 +461,41 @@ def main(cfg: DictConfig) -> dict[str, Any]:
         f"  summary:     {Path(trainer.run_dir) / SUMMARY}"
     )
     return summary
+
+
+def composition_error(err: ConfigCompositionException) -> str:
+    """Hydra's composition error in one line; a key the chosen algorithm lacks names the keys it has."""
+    cause = err.__cause__
+    object_type = getattr(cause, "object_type", None)
+    if isinstance(cause, OmegaConfBaseException) and object_type in ALGORITHMS.values():
+        options = ", ".join(sorted(f.name for f in dataclasses.fields(object_type)))
+        return f"{cause.full_key} is not an option of algo={object_type.name}; its options: {options}"
+    first, *rest = [line.strip() for line in str(err).splitlines() if line.strip()]
+    if isinstance(cause, OmegaConfBaseException):
+        return f"{first} {str(cause.msg).splitlines()[0]}"
+    if rest and rest[0].startswith("Available options"):  # a group option that does not exist
+        options = [o for o in rest[1:] if not o.startswith("Config search path") and "=" not in o]
+        return f"{first}; {rest[0].lower()} {', '.join(o for o in options if not o.endswith('_schema'))}"
+    return " ".join([first, *rest])
+
+
+def main() -> None:
+    """``code-train``: :func:`app` with Hydra's composition errors (an unknown key, say) in one line.
+
+    Hydra reports composition errors itself, over several lines, unless ``HYDRA_FULL_ERROR``
+    is set; then they reach this function. A user who sets it gets Hydra's full report.
+    """
+    if os.environ.get("HYDRA_FULL_ERROR"):
+        app()
+        return
+    os.environ["HYDRA_FULL_ERROR"] = "1"
+    try:
+        app()
+    except ConfigCompositionException as err:
+        print(f"code-train: error: {composition_error(err)}", file=sys.stderr)
+        sys.exit(2)
+    finally:
+        del os.environ["HYDRA_FULL_ERROR"]
 
 
 if __name__ == "__main__":

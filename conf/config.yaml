@@ -4,6 +4,8 @@ defaults:
   - env: 2u1o
   - objective: mission   # mission | paper (conf/objective/)
   - algo: code
+  - learner: td3         # td3 | paper (conf/learner/): the paper's learner switches TD3's stabilisers off
+  - optional learner_keys@algo: ${learner}_${algo}  # what that choice sets for the chosen algorithm, if anything
   - override hydra/job_logging: delayed  # the log file only appears once something is logged
   - _self_
 

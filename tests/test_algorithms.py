@@ -7,25 +7,41 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 
-from code_torchrl.algorithms import BUILDERS
-from code_torchrl.config import ALGORITHMS
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+
+from code_torchrl.algorithms import ALGORITHMS, OffPolicyConfig
 from code_torchrl.train import Trainer
 
 SMALL = [
     "train.episodes=16", "train.num_envs=8", "train.warmup_episodes=8", "train.eval_every=16",
-    "train.eval_episodes=4", "train.checkpoint_every=16", "train.progress=false", "algo.batch_episodes=4",
-    "algo.num_samples=2", "env.max_steps=25",
+    "train.eval_episodes=4", "train.checkpoint_every=16", "train.progress=false", "env.max_steps=25",
 ]
 COMPARED = ["naive_default", "maddpg", "vdn", "iql", "shapley", "coma"]
 
 
 def make_cfg(run_dir, *overrides: str, small=True):
+    algo = next((o.split("=")[1] for o in overrides if o.startswith("algo=")), "code")
+    own = []  # the small-run settings the chosen algorithm has
+    if small and issubclass(ALGORITHMS[algo], OffPolicyConfig):
+        own.append("algo.batch_episodes=4")
+    if small and hasattr(ALGORITHMS[algo], "num_samples"):
+        own.append("algo.num_samples=2")
     with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
-        return compose("config", overrides=[*(SMALL if small else []), f"run_dir={run_dir}", *overrides])
+        return compose("config", overrides=[*(SMALL if small else []), *own, f"run_dir={run_dir}", *overrides])
 
 
-def test_every_configured_algorithm_has_a_builder():
-    assert set(ALGORITHMS) <= set(BUILDERS)
+def test_every_configured_algorithm_is_registered_with_its_own_config():
+    for name in ("code", "naive_default", "maddpg", "vdn", "iql", "shapley", "coma"):
+        cfg = make_cfg(".", f"algo={name}", small=False)
+        assert cfg.algo.name == name and OmegaConf.get_type(cfg.algo) is ALGORITHMS[name]
+
+
+@pytest.mark.parametrize("algo, key", [("vdn", "n_bins"), ("coma", "tau"), ("maddpg", "num_samples"), ("iql", "twin_critic")])
+def test_a_key_the_algorithm_lacks_is_rejected_at_composition(algo, key):
+    with pytest.raises(ConfigCompositionException) as err:
+        make_cfg(".", f"algo={algo}", f"algo.{key}=1", small=False)
+    assert f"Key '{key}' not in '{ALGORITHMS[algo].__name__}'" in str(err.value.__cause__)
 
 
 def test_algorithm_configs_keep_the_shared_budget():
@@ -56,7 +72,7 @@ def test_algorithm_trains_without_nan(tmp_path, algo, env, reward):
     for name, params in trainer.learner.parameters.items():
         assert all(torch.isfinite(p).all() for p in params), name
     if trainer.learner.on_policy:  # each collected batch once, no replay
-        assert len(trainer.buffer) == 0 and summary["updates"] == summary["episodes"] // 8
+        assert trainer.buffer is None and summary["updates"] == summary["episodes"] // 8
     assert (tmp_path / "checkpoint.pt").is_file()
 
 

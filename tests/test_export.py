@@ -18,6 +18,7 @@ from code_torchrl.export import (
     run_onnx,
 )
 from code_torchrl.models import GRUActor
+from code_torchrl.trained_actor import load_actor
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _checkpoints import write_untrained_checkpoint  # noqa: E402
@@ -43,8 +44,6 @@ def _reference(actor: GRUActor, obs: torch.Tensor) -> torch.Tensor:
 def actors(tmp_path_factory):
     torch.manual_seed(0)
     root = tmp_path_factory.mktemp("ckpt")
-    from code_torchrl.algorithms import load_actor
-
     trained_layout, _ = load_actor(str(write_untrained_checkpoint(root / "checkpoint.pt", "3u2o")))
     return {"checkpoint-3u2o": trained_layout, "plain-2u1o": GRUActor((3, 4, 2), 2).eval()}
 

@@ -77,10 +77,21 @@ def test_closest_approach_is_in_the_past_for_a_receding_object():
 
 
 def test_feature_choices_of_the_config_are_the_models():
-    from code_torchrl.config import FEATURES as CONFIG_FEATURES
+    from hydra import compose, initialize_config_module
+
+    from code_torchrl.config import validate
+    from code_torchrl.errors import ConfigError
     from code_torchrl.models import FEATURES, make_features
 
-    assert tuple(FEATURES) == CONFIG_FEATURES
+    with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
+        for key in ("actor_features", "critic_features"):
+            cfg = compose("config", overrides=["run_dir=.", f"algo.{key}=polar"])
+            try:
+                validate(cfg)
+            except ConfigError as err:
+                assert f"algo.{key}='polar' is invalid; allowed: {' | '.join(FEATURES)}" == str(err)
+            else:
+                raise AssertionError(f"an unknown algo.{key} was accepted")
     try:
         make_features("polar", (3, 4, 2))
     except ValueError as err:

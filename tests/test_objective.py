@@ -5,11 +5,13 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 
-from code_torchrl.algorithms import build_learner, load_actor
+from code_torchrl.algorithms import build_learner
 from code_torchrl.checkpoint import load_checkpoint, save_checkpoint
+from code_torchrl.environment import make_env
 from code_torchrl.envs import SwarmAvoidanceEnv
 from code_torchrl.models import CriticEnsemble
-from code_torchrl.train import make_env, train
+from code_torchrl.trained_actor import load_actor
+from code_torchrl.train import train
 from test_train import make_cfg
 
 

@@ -13,6 +13,7 @@ from hydra import compose, initialize_config_module
 
 from code_torchrl.checkpoint import load_checkpoint, save_checkpoint
 from code_torchrl.train import Trainer, train
+from code_torchrl.trained_actor import load_actor
 
 SMALL = [
     "train.episodes=48", "train.num_envs=8", "train.warmup_episodes=8", "train.eval_every=48",
@@ -114,12 +115,27 @@ def test_csv_logger_writes_the_same_scalars(tmp_path):
     assert (scalars / "eval" / "success_rate.csv").is_file() and not (tmp_path / "tensorboard").exists()
 
 
+def all_scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    """Every TensorBoard scalar of a run but the clocks (``time/*``, ``*wall_time*``)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir / "tensorboard"), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]
+            if not tag.startswith("time/") and "wall_time" not in tag}
+
+
 def test_same_seed_same_learning_curve(tmp_path):
+    """The project is deterministic: the same seed gives the same scalars, bit for bit."""
     a = train(make_cfg(tmp_path / "a", "train.episodes=24"))
     b = train(make_cfg(tmp_path / "b", "train.episodes=24"))
-    assert tb_scalars(tmp_path / "a", "train/episode_reward") == tb_scalars(tmp_path / "b", "train/episode_reward")
-    assert tb_scalars(tmp_path / "a", "loss/loss_value") == tb_scalars(tmp_path / "b", "loss/loss_value")
+    scalars = all_scalars(tmp_path / "a")
+    assert {"train/episode_reward", "loss/loss_value", "loss/q_tot", "eval/success_rate"} <= set(scalars)
+    assert scalars == all_scalars(tmp_path / "b")
     assert a["eval"] == b["eval"]
+    c = train(make_cfg(tmp_path / "c", "train.episodes=24", "seed=1"))
+    assert all_scalars(tmp_path / "c")["train/episode_reward"] != scalars["train/episode_reward"]
+    assert c["episodes"] == a["episodes"]
 
 
 @pytest.mark.parametrize(
@@ -129,6 +145,8 @@ def test_same_seed_same_learning_curve(tmp_path):
         ("algo.actor_update=sgd", "algo.actor_update='sgd' is invalid"),
         ("env.d_obs=-1", "d_obs=-1.0 is invalid"),
         ("algo.gamma=1.5", "algo.gamma=1.5 is invalid"),
+        ("algo=vdn algo.n_bins=5", "algo.n_bins is not an option of algo=vdn; its options: action_penalty, actor_features"),
+        ("train.foo=1", "Could not override 'train.foo'. Key 'foo' not in 'TrainConfig'"),
         ("logger=wandb", "logger='wandb' is invalid; allowed: tensorboard | csv"),
         pytest.param("device=cuda", "device='cuda' is invalid; allowed: cpu (torch.cuda.is_available() is False",
                      marks=pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is there")),
@@ -136,7 +154,7 @@ def test_same_seed_same_learning_curve(tmp_path):
 )
 def test_bad_values_fail_in_one_line_before_work(tmp_path, override, message):
     proc = subprocess.run(
-        [sys.executable, "-m", "code_torchrl.train", override, f"hydra.run.dir={tmp_path}", "train.progress=false"],
+        [sys.executable, "-m", "code_torchrl.train", *override.split(), f"hydra.run.dir={tmp_path}", "train.progress=false"],
         capture_output=True, text=True, timeout=120, cwd=tmp_path,
     )
     assert proc.returncode == 2, proc.stderr
@@ -168,8 +186,6 @@ def test_foreign_checkpoint_gives_one_line_error(tmp_path):
 
 
 def test_best_actor_is_chosen_on_validation_seeds_and_tested_on_held_back_ones(tmp_path):
-    from code_torchrl.algorithms import load_actor
-
     summary = train(make_cfg(tmp_path, "train.eval_every=16"))
     state = load_checkpoint(tmp_path / "checkpoint.pt")
     assert state["best"]["episode"] == summary["eval_best_episode"] > 0

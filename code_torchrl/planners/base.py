@@ -28,14 +28,11 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from code_torchrl.environment import base_env
+from code_torchrl.models import GRUActor, make_policy
+from code_torchrl.trained_actor import load_actor
+
 ACTION_KEY = ("agents", "action")
-
-
-def base_env(env: Any):
-    """The ``SwarmAvoidanceEnv`` under any stack of TorchRL transforms."""
-    while hasattr(env, "base_env"):
-        env = env.base_env
-    return env
 
 
 class Policy(TensorDictModuleBase):
@@ -131,18 +128,15 @@ class RandomPolicy(Policy):
 class ActorPolicy(Policy):
     """A trained GRU actor behind the same interface (deterministic actions).
 
-    Wraps ``code_torchrl.models.make_policy(actor)``. The environment must be a
-    ``TransformedEnv`` with ``InitTracker()`` and ``actor.make_primer()`` (see
-    :func:`code_torchrl.train.make_env`) so that ``("agents", "rnn_hidden")`` and
-    ``"is_init"`` are present; :meth:`make_env` builds such an environment.
+    Wraps ``code_torchrl.models.make_policy(actor)``. The environment must carry the
+    actor's recurrent state: ``code_torchrl.environment.make_env(cfg, batch, seed, actor)``
+    builds it with ``InitTracker()`` and ``actor.make_primer()``.
     """
 
     name = "actor"
 
-    def __init__(self, actor, config: dict | None = None, label: str | None = None) -> None:
+    def __init__(self, actor: GRUActor, config: dict | None = None, label: str | None = None) -> None:
         super().__init__()
-        from code_torchrl.models import make_policy
-
         self.actor = actor
         self.config = config or {}
         self.module = make_policy(actor)
@@ -153,8 +147,6 @@ class ActorPolicy(Policy):
 
     @classmethod
     def from_checkpoint(cls, path: str, device: str = "cpu", label: str | None = None) -> "ActorPolicy":
-        from code_torchrl.algorithms import load_actor
-
         actor, config = load_actor(str(path), device=device)
         return cls(actor, config, label=label)
 

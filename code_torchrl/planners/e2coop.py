@@ -101,6 +101,10 @@ Deviations from the authors' code that remain with ``variant="authors"`` (and wh
   which gives NaN costs that never win);
 - the global-best jitter draws one Gaussian number per call for all UAVs planned in it
   (the authors: one per iteration for the UAVs of one swarm, the same thing at batch 1).
+
+Why one file of this length: it is one planner whose steps share the per-call context and
+each step's two variants stand side by side; a fifth of the lines is this account of
+how it follows and where it departs from the authors' code.
 """
 from __future__ import annotations
 

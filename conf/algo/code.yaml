@@ -1,4 +1,4 @@
 # CoDe: counterfactual baseline over coalitions U^{-j} and K uniform actions (Algorithm 2).
-name: code
-baseline: counterfactual
-num_samples: 10
+defaults:
+  - code_schema  # code_torchrl/algorithms/code.py
+  - _self_

@@ -14,10 +14,11 @@
 # TD(lambda = 0.8), gradient clip 10, hard target copy every 200 critic steps. pymarl
 # takes one critic step per time step of the batch (about T = 40 here); we take one per
 # batch, so 200 pymarl steps correspond to about 5 of ours.
+defaults:
+  - coma_schema@algo  # code_torchrl/algorithms/coma.py
+  - _self_
+
 algo:
-  name: coma
-  n_bins: 11
-  td_lambda: 0.8
   target_update_every: 5
   actor_lr: 5.0e-4
   critic_lr: 5.0e-4

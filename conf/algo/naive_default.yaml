@@ -1,3 +1,4 @@
 # Naive Default: CoDe with the default-action baseline b_i = Q(a_i <- 0); same actor update.
-name: naive_default
-baseline: default_action
+defaults:
+  - naive_default_schema  # code_torchrl/algorithms/code.py
+  - _self_

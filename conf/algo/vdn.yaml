@@ -4,7 +4,10 @@
 # penalty 1e-3 * mu^2. Kept from the shared framework for a fair comparison: episodes per
 # batch, tau = 0.01 once per update (FACMAC: 0.001 per environment step), gamma and the
 # exploration schedule.
-name: vdn
+defaults:
+  - vdn_schema  # code_torchrl/algorithms/vdn.py
+  - _self_
+
 actor_lr: 1.0e-3
 critic_lr: 1.0e-3
 grad_clip: 0.5

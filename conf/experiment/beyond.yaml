@@ -5,15 +5,10 @@
 #   code-report runs/beyond
 # Same per-run budget as +experiment=table1.
 # The paper's objective (objective=paper): the setting of the results docs/results.md reports for it.
+# and the paper's learner: no target actor, one critic, no target smoothing (conf/learner/paper.yaml).
 defaults:
   - override /objective: paper
-
-# and the paper's learner: no target actor, one critic, no target smoothing
-algo:
-  target_actor: false
-  twin_critic: false
-  target_noise: 0.0
-  baseline_every: 1
+  - override /learner: paper
 
 hydra:
   sweeper:

@@ -4,15 +4,10 @@
 #   code-train -m +experiment=code_targets env=3u2o train.episodes=2500
 #   code-report runs/results
 # The paper's objective (objective=paper): the setting of the results docs/results.md reports for it.
+# and the paper's learner: no target actor, one critic, no target smoothing (conf/learner/paper.yaml).
 defaults:
   - override /objective: paper
-
-# and the paper's learner: no target actor, one critic, no target smoothing
-algo:
-  target_actor: false
-  twin_critic: false
-  target_noise: 0.0
-  baseline_every: 1
+  - override /learner: paper
 
 hydra:
   sweeper:

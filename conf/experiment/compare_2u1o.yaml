@@ -4,15 +4,10 @@
 #   code-train -m +experiment=compare_2u1o hydra/launcher=local_parallel
 #   code-report runs/results
 # The paper's objective (objective=paper): the setting of the results docs/results.md reports for it.
+# and the paper's learner: no target actor, one critic, no target smoothing (conf/learner/paper.yaml).
 defaults:
   - override /objective: paper
-
-# and the paper's learner: no target actor, one critic, no target smoothing
-algo:
-  target_actor: false
-  twin_critic: false
-  target_noise: 0.0
-  baseline_every: 1
+  - override /learner: paper
 
 hydra:
   sweeper:
@@ -21,7 +16,8 @@ hydra:
       seed: 0,1,2
   sweep:
     dir: runs/results
-    subdir: ${env.name}-${reward}/${algo.name}-${algo.actor_update}/seed${seed}-${code_config_hash:}
+    # <algo>-<actor update> beside code_targets' runs; algorithms without algo.actor_update: <algo>-dpg
+    subdir: ${env.name}-${reward}/${algo.name}-${oc.select:algo.actor_update,dpg}/seed${seed}-${code_config_hash:}
 
 train:
   episodes: 1500

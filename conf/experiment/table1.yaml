@@ -12,15 +12,10 @@
 # episodes); raise train.episodes / exploration.anneal_episodes on the command line for a
 # longer sweep, e.g. train.episodes=6000 exploration.anneal_episodes=4000.
 # The paper's objective (objective=paper): the setting of the results docs/results.md reports for it.
+# and the paper's learner: no target actor, one critic, no target smoothing (conf/learner/paper.yaml).
 defaults:
   - override /objective: paper
-
-# and the paper's learner: no target actor, one critic, no target smoothing
-algo:
-  target_actor: false
-  twin_critic: false
-  target_noise: 0.0
-  baseline_every: 1
+  - override /learner: paper
 
 hydra:
   sweeper:

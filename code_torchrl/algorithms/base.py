@@ -1,0 +1,167 @@
+"""The registry of algorithms and what every algorithm's typed config shares.
+
+An algorithm is one config dataclass (a subclass of :class:`AlgoConfig`, decorated with
+:func:`register_algorithm`) that builds its :class:`~code_torchrl.algorithms.Learner`; the
+decorator stores it in Hydra's ``algo`` group as ``<name>_schema``, which
+``conf/algo/<name>.yaml`` extends. A key the algorithm does not have is then rejected
+when Hydra composes the config. docs/extending.md walks through adding one.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any, ClassVar, TypeVar
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
+from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.objectives import LossModule, SoftUpdate
+
+from code_torchrl.errors import ConfigError, check
+from code_torchrl.models import FEATURES, ActorSpec, AnnealedEpsilon, EpsilonMixExploration, GRUActor, build_actor
+
+from .learner import Learner
+
+__all__ = [
+    "ALGORITHMS",
+    "AlgoConfig",
+    "ExplorationConfig",
+    "OffPolicyConfig",
+    "TaskSpec",
+    "algo_config",
+    "register_algorithm",
+]
+
+#: algorithm name -> its config dataclass (``algo=<name>``)
+ALGORITHMS: dict[str, type[AlgoConfig]] = {}
+
+
+@dataclass
+class ExplorationConfig:
+    """a = π(o)(1-ε) + N(0, noise_std)·ε, ε annealed exponentially per collected episode."""
+
+    eps_start: float = 1.0
+    eps_end: float = 0.1
+    anneal_episodes: int = 2000  # the paper anneals over 12000 episodes of a much longer run
+    noise_std: float = 0.5
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """What the networks need to know of the task: agents, per-agent observation, global state."""
+
+    n_agents: int
+    obs_shape: tuple[int, ...]
+    state_dim: int
+
+    @property
+    def obs_dim(self) -> int:
+        return math.prod(self.obs_shape)
+
+    @classmethod
+    def of(cls, env: EnvBase) -> TaskSpec:
+        """The task of a swarm environment (bare or under transforms)."""
+        base = env.base_env if isinstance(env, TransformedEnv) else env
+        obs_shape = tuple(env.observation_spec["agents", "observation"].shape[2:])
+        return cls(n_agents=base.n_uavs, obs_shape=obs_shape, state_dim=base.state_dim)
+
+
+@dataclass
+class AlgoConfig(ABC):
+    """Settings every algorithm has (``algo.*``); a subclass adds its own and builds its learner."""
+
+    name: str = ""
+    gamma: float = 0.99
+    actor_lr: float = 5e-4
+    critic_lr: float = 1e-3
+    grad_clip: float = 10.0
+    hidden: int = 32
+    # actor input (code_torchrl.models.FEATURES): "raw" = the flattened world-frame observation
+    # (the paper's array); "ego" = the same vectors in the UAV's heading frame plus the way to
+    # its target; "ego_approach" = ego plus each sensed object's closest approach
+    actor_features: str = "ego"
+    critic_hidden: int = 256
+
+    #: whether the learner updates once on each collected batch (no replay buffer)
+    on_policy: ClassVar[bool] = False
+
+    def check(self) -> None:
+        """One-line :class:`~code_torchrl.errors.ConfigError` for a value out of range."""
+        features = " | ".join(FEATURES)
+        check(self.actor_features in FEATURES, "algo.actor_features", self.actor_features, features)
+        for key in ("actor_lr", "critic_lr", "grad_clip"):
+            check(getattr(self, key) > 0, f"algo.{key}", getattr(self, key), "> 0")
+        check(0.0 <= self.gamma < 1.0, "algo.gamma", self.gamma, "[0, 1)")
+
+    def actor_spec(self, task: TaskSpec) -> ActorSpec:
+        """The actor this algorithm trains (saved in checkpoints to rebuild it alone)."""
+        return ActorSpec(obs_shape=task.obs_shape, n_agents=task.n_agents, hidden=self.hidden,
+                         features=self.actor_features)
+
+    def actor_and_exploration(self, task: TaskSpec, exploration: ExplorationConfig) -> tuple[GRUActor, AnnealedEpsilon]:
+        """The actor and the paper's epsilon-mix exploration around it."""
+        actor = build_actor(self.actor_spec(task))
+        return actor, EpsilonMixExploration(
+            eps_init=exploration.eps_start,
+            eps_end=exploration.eps_end,
+            annealing_episodes=exploration.anneal_episodes,
+            noise_std=exploration.noise_std,
+        )
+
+    @abstractmethod
+    def build(self, task: TaskSpec, exploration: ExplorationConfig) -> Learner:
+        """The untrained learner of this algorithm on ``task``."""
+
+
+@dataclass
+class OffPolicyConfig(AlgoConfig):
+    """Settings of the learners trained on replayed episodes, with soft target updates."""
+
+    tau: float = 0.01
+    batch_episodes: int = 32
+    updates_per_episode: float = 1.0
+    buffer_episodes: int = 5000
+    action_penalty: float = 0.0
+
+    def check(self) -> None:
+        super().check()
+        check(0.0 < self.tau <= 1.0, "algo.tau", self.tau, "(0, 1]")
+        for key in ("batch_episodes", "buffer_episodes"):
+            check(getattr(self, key) > 0, f"algo.{key}", getattr(self, key), "> 0")
+        check(self.updates_per_episode >= 0, "algo.updates_per_episode", self.updates_per_episode, ">= 0")
+
+    def learner(self, actor: GRUActor, exploration: AnnealedEpsilon, loss: LossModule) -> Learner:
+        """Adam on actor and critic, ``SoftUpdate(tau)`` of the target networks once per update."""
+        return Learner.assemble(actor, exploration, loss, {"actor": self.actor_lr, "critic": self.critic_lr},
+                                self.grad_clip, SoftUpdate(loss, tau=self.tau))
+
+
+AlgoT = TypeVar("AlgoT", bound=type[AlgoConfig])
+
+
+def register_algorithm(cls: AlgoT) -> AlgoT:
+    """Class decorator: ``algo=<cls.name>`` trains with ``cls`` (its Hydra schema is ``algo/<name>_schema``)."""
+    name = cls.__dataclass_fields__["name"].default
+    if not name:
+        raise ValueError(f"{cls.__qualname__} has no name: give its dataclass a `name: str = \"...\"` field")
+    known = ALGORITHMS.get(name)
+    if known is not None and known.__qualname__ != cls.__qualname__:
+        raise ValueError(f"algorithm {name!r} is already registered by {known.__module__}.{known.__qualname__}")
+    ALGORITHMS[name] = cls
+    ConfigStore.instance().store(group="algo", name=f"{name}_schema", node=cls)
+    return cls
+
+
+def algo_config(node: DictConfig | dict[str, Any]) -> AlgoConfig:
+    """The typed config of a composed or saved ``algo`` node; keys its algorithm lacks are refused."""
+    name = node.get("name")
+    cls = ALGORITHMS.get(name)
+    if cls is None:
+        raise ConfigError(f"algo.name={name!r} is invalid; allowed: {' | '.join(sorted(ALGORITHMS))}")
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(node) - fields)
+    if unknown:
+        raise ConfigError(f"algo.{unknown[0]} is not an option of algo={name}; its options: {', '.join(sorted(fields))}")
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(cls), node))

@@ -1,0 +1,92 @@
+"""What the training loop needs from an algorithm: policies, loss, optimisers, target updates."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.objectives import HardUpdate, LossModule, SoftUpdate
+
+from code_torchrl.models import AnnealedEpsilon, GRUActor, make_policy, upgrade_central_critic_keys
+
+__all__ = ["Learner"]
+
+
+@dataclass
+class Learner:
+    """``policy`` acts in the collector (with exploration), ``eval_policy`` deterministically;
+    ``loss`` maps an episode batch to ``loss_*`` terms; one Adam per parameter group
+    (``actor``, ``critic``), clipped by global norm. On-policy learners (COMA) are updated
+    once on each collected batch instead of on replayed episodes."""
+
+    actor: GRUActor
+    policy: TensorDictModuleBase
+    eval_policy: TensorDictModuleBase
+    exploration: AnnealedEpsilon
+    loss: LossModule
+    optimizers: dict[str, torch.optim.Optimizer]
+    parameters: dict[str, list[torch.nn.Parameter]]
+    target_updater: SoftUpdate | HardUpdate | None
+    grad_clip: float
+    on_policy: bool = False
+
+    @classmethod
+    def assemble(
+        cls,
+        actor: GRUActor,
+        exploration: AnnealedEpsilon,
+        loss: LossModule,
+        lrs: dict[str, float],
+        grad_clip: float,
+        target_updater: SoftUpdate | HardUpdate | None,
+        on_policy: bool = False,
+    ) -> Learner:
+        """The learner around ``loss``: ``lrs`` gives the learning rate of ``actor`` and ``critic``."""
+        parameters = {
+            "actor": list(loss.actor_network_params.values(True, True)),
+            "critic": list(loss.value_network_params.values(True, True)),
+        }
+        return cls(
+            actor=actor,
+            policy=make_policy(actor, exploration),
+            eval_policy=make_policy(actor),
+            exploration=exploration,
+            loss=loss,
+            optimizers={name: torch.optim.Adam(params, lr=lrs[name]) for name, params in parameters.items()},
+            parameters=parameters,
+            target_updater=target_updater,
+            grad_clip=grad_clip,
+            on_policy=on_policy,
+        )
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        """One gradient step on ``batch`` and one step of the target updater."""
+        out = self.loss(batch)
+        total = sum(out[key] for key in out.keys() if key.startswith("loss_"))
+        for opt in self.optimizers.values():
+            opt.zero_grad(set_to_none=True)
+        total.backward()
+        info = {key: float(out[key].detach()) for key in out.keys()}
+        for name, params in self.parameters.items():
+            info[f"grad_norm_{name}"] = float(torch.nn.utils.clip_grad_norm_(params, self.grad_clip))
+        for opt in self.optimizers.values():
+            opt.step()
+        if self.target_updater is not None:
+            self.target_updater.step()
+        return info
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "loss": self.loss.state_dict(),
+            "exploration": self.exploration.state_dict(),
+            "optimizers": {name: opt.state_dict() for name, opt in self.optimizers.items()},
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Also a learner saved before the centralised critic shared the branch-critic base."""
+        self.loss.load_state_dict(upgrade_central_critic_keys(state["loss"]))
+        self.exploration.load_state_dict(state["exploration"])
+        for name, opt in self.optimizers.items():
+            opt.load_state_dict(state["optimizers"][name])

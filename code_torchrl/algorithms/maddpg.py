@@ -1,0 +1,63 @@
+"""MADDPG: the centralised critic ``f_w(s, o, a)`` and the shared GRU actor (``algo=maddpg``)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from code_torchrl.errors import check
+from code_torchrl.losses import MADDPGLoss
+from code_torchrl.models import FEATURES, CentralCritic, CriticEnsemble, make_features
+
+from .base import ExplorationConfig, OffPolicyConfig, TaskSpec, register_algorithm
+from .learner import Learner
+
+__all__ = ["MADDPGConfig"]
+
+
+@register_algorithm
+@dataclass
+class MADDPGConfig(OffPolicyConfig):
+    """MADDPG as :class:`~code_torchrl.losses.MADDPGLoss`, with TD3's stabilisers as options.
+
+    ``target_actor``, ``twin_critic`` and ``target_noise`` are TD3's; the paper has none of
+    them (``learner=paper`` switches them off, see conf/learner/).
+    """
+
+    name: str = "maddpg"
+    critic_features: str = "ego"  # algo.actor_features' choice for each agent's part of the joint observation
+    critic_branch: int = 32  # width of each input branch of the centralised critic (the paper: 32)
+    critic_depth: int = 1  # ReLU layers after the branches of the centralised critic (the paper: 1)
+    target_actor: bool = True
+    twin_critic: bool = True
+    target_noise: float = 0.2
+    target_noise_clip: float = 0.5
+    lambda_return: float = 0.0  # critic targets: 0 = one-step TD (the paper), else lambda-returns
+
+    def check(self) -> None:
+        super().check()
+        check(self.critic_features in FEATURES, "algo.critic_features", self.critic_features, " | ".join(FEATURES))
+        check(self.target_noise >= 0, "algo.target_noise", self.target_noise, ">= 0 (0 = no smoothing)")
+        check(self.target_noise_clip > 0, "algo.target_noise_clip", self.target_noise_clip, "> 0")
+        check(self.critic_depth >= 1, "algo.critic_depth", self.critic_depth, "an int >= 1")
+        check(0.0 <= self.lambda_return <= 1.0, "algo.lambda_return", self.lambda_return, "[0, 1]")
+
+    def critic(self, task: TaskSpec) -> CentralCritic | CriticEnsemble:
+        """The joint critic ``f_w(s, o, a)``, or two of them (``twin_critic``)."""
+
+        def one() -> CentralCritic:
+            return CentralCritic(task.n_agents, task.obs_dim, task.state_dim, branch_size=self.critic_branch,
+                                 hidden_size=self.critic_hidden, depth=self.critic_depth,
+                                 features=make_features(self.critic_features, task.obs_shape))
+
+        return CriticEnsemble([one(), one()]) if self.twin_critic else one()
+
+    def loss_options(self) -> dict[str, Any]:
+        """Keyword arguments of :class:`~code_torchrl.losses.MADDPGLoss` (and CoDe's) from this config."""
+        return dict(gamma=self.gamma, action_penalty=self.action_penalty, target_actor=self.target_actor,
+                    target_noise=self.target_noise, target_noise_clip=self.target_noise_clip,
+                    lambda_return=self.lambda_return)
+
+    def build(self, task: TaskSpec, exploration: ExplorationConfig) -> Learner:
+        actor, explore = self.actor_and_exploration(task, exploration)
+        loss = MADDPGLoss(actor, self.critic(task), n_agents=task.n_agents, **self.loss_options())
+        return self.learner(actor, explore, loss)

@@ -1,0 +1,35 @@
+"""Shapley Q (SQDDPG, ``algo=shapley``): the marginal contribution critic over sampled coalitions."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from code_torchrl.errors import check
+from code_torchrl.losses import ShapleyLoss
+from code_torchrl.models import ShapleyCritic
+
+from .base import ExplorationConfig, OffPolicyConfig, TaskSpec, register_algorithm
+from .learner import Learner
+
+__all__ = ["ShapleyConfig"]
+
+
+@register_algorithm
+@dataclass
+class ShapleyConfig(OffPolicyConfig):
+    """:class:`~code_torchrl.losses.ShapleyLoss`: ``num_permutations`` sampled orderings, or
+    every coalition with its Shapley weight (``exact_shapley``)."""
+
+    name: str = "shapley"
+    num_permutations: int = 5
+    exact_shapley: bool = False
+
+    def check(self) -> None:
+        super().check()
+        check(self.num_permutations > 0, "algo.num_permutations", self.num_permutations, "> 0")
+
+    def build(self, task: TaskSpec, exploration: ExplorationConfig) -> Learner:
+        actor, explore = self.actor_and_exploration(task, exploration)
+        critic = ShapleyCritic(task.n_agents, task.obs_dim, task.state_dim, hidden_size=self.critic_hidden)
+        loss = ShapleyLoss(actor, critic, n_agents=task.n_agents, num_permutations=self.num_permutations,
+                           exact=self.exact_shapley, gamma=self.gamma, action_penalty=self.action_penalty)
+        return self.learner(actor, explore, loss)
