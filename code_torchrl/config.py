@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from importlib import resources
 from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
@@ -197,6 +198,19 @@ def _config_hash_resolver(*, _root_: DictConfig) -> str:
     return config_hash(_root_)
 
 
+def config_group_options(group: str) -> str:
+    """The options of a config group in ``conf/`` (``2u1o, 3u2o, ...``), for the ``--help`` texts;
+    the algorithms' schemas, stored beside their YAML files, are left out."""
+    names = (p.name.removesuffix(".yaml") for p in resources.files("code_torchrl.conf").joinpath(group).iterdir())
+    return ", ".join(sorted(name for name in names if not name.startswith("_") and name != "__init__.py"))
+
+
+def register_group_options_resolver() -> None:
+    """``${code_group_options:<group>}`` for the ``--help`` templates."""
+    if not OmegaConf.has_resolver("code_group_options"):
+        OmegaConf.register_new_resolver("code_group_options", config_group_options)
+
+
 def register_configs() -> None:
     """Register the schema so ``conf/config.yaml`` can extend it (``defaults: [schema]``), and
     the ``${code_config_hash:}`` resolver that makes multirun folders unique per config (each
@@ -205,6 +219,7 @@ def register_configs() -> None:
     cs.store(name="schema", node=Config)
     if not OmegaConf.has_resolver("code_config_hash"):
         OmegaConf.register_new_resolver("code_config_hash", _config_hash_resolver)
+    register_group_options_resolver()
 
 
 def check_device(device: str, key: str = "device") -> None:

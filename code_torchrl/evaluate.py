@@ -34,7 +34,6 @@ import os
 import platform
 import sys
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any, Optional
 
@@ -46,7 +45,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from code_torchrl.checkpoint import load_checkpoint
-from code_torchrl.config import ConfigError, EnvConfig, check_device
+from code_torchrl.config import ConfigError, EnvConfig, check_device, register_group_options_resolver
 from code_torchrl.environment import make_env
 from code_torchrl.evaluation import run_episodes
 from code_torchrl.planners import PLANNERS, ActorPolicy, Policy, make_planner
@@ -143,20 +142,13 @@ class FigureConfig:
     out_dir: str = "."
 
 
-def config_group_options(group: str) -> str:
-    """The options of a config group in ``conf/`` (``2u1o, 3u2o, ...``), for the ``--help`` text."""
-    names = (p.name.removesuffix(".yaml") for p in resources.files("code_torchrl.conf").joinpath(group).iterdir())
-    return ", ".join(sorted(name for name in names if not name.startswith("_") and name != "__init__.py"))
-
-
 def register_eval_configs() -> None:
+    """The schemas of code-eval and the figures; their --help lists only the groups they use
+    (``${code_group_options:env}``: conf/ also holds code-train's algo/ and experiment/)."""
     cs = ConfigStore.instance()
     cs.store(name="eval_schema", node=EvalConfig)
     cs.store(name="figure_schema", node=FigureConfig)
-    if not OmegaConf.has_resolver("code_group_options"):
-        # --help of code-eval and the figures lists only the groups they use (conf/ also holds
-        # code-train's algo/ and experiment/, which would do nothing here)
-        OmegaConf.register_new_resolver("code_group_options", config_group_options)
+    register_group_options_resolver()
 
 
 register_eval_configs()

@@ -26,6 +26,26 @@ hydra:
     # the budget ones (train.episodes, train.resume, ...), so each configuration of a sweep
     # gets its own folder and a longer budget finds the same one
     subdir: ${env.name}-${reward}/${algo.name}/seed${seed}-${code_config_hash:}
+  help:
+    app_name: code-train
+    template: |
+      ${hydra.help.header}
+      == Configuration groups ==
+      Compose your configuration from those groups (group=option)
+
+      env: ${code_group_options:env}
+      objective: ${code_group_options:objective}
+      algo: ${code_group_options:algo}
+      learner: ${code_group_options:learner}
+      +preset: ${code_group_options:preset}
+      +experiment: ${code_group_options:experiment}
+
+      == Config ==
+      Override anything in the config (foo.bar=value); algo.* has the chosen algorithm's keys only
+
+      $CONFIG
+
+      ${hydra.help.footer}
   job:
     chdir: false
   # nothing is written before the command is validated: code-train saves config.yaml itself,

@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import pytest
 import torch
 from hydra import compose, initialize_config_module
-
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
@@ -80,3 +81,11 @@ def test_on_policy_run_resumes(tmp_path):
     first = Trainer(make_cfg(tmp_path, "algo=coma", "train.episodes=8")).run()
     second = Trainer(make_cfg(tmp_path, "algo=coma", "train.resume=true")).run()
     assert second["episodes"] == 16 and second["updates"] == first["updates"] + 1
+
+
+def test_help_lists_the_algorithms_not_their_schemas(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "code_torchrl.train", "--help"], capture_output=True, text=True,
+                          cwd=tmp_path, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "algo: code, coma, iql, maddpg, naive_default, shapley, vdn" in proc.stdout
+    assert "_schema" not in proc.stdout and "learner: paper, td3" in proc.stdout
