@@ -16,7 +16,9 @@ from typing import Any, Mapping
 
 import torch
 from hydra.core.config_store import ConfigStore
+from hydra.errors import ConfigCompositionException
 from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from code_torchrl.algorithms import ALGORITHMS, AlgoConfig, ExplorationConfig, algo_config
 from code_torchrl.errors import ConfigError
@@ -220,6 +222,22 @@ def register_configs() -> None:
     if not OmegaConf.has_resolver("code_config_hash"):
         OmegaConf.register_new_resolver("code_config_hash", _config_hash_resolver)
     register_group_options_resolver()
+
+
+def composition_error(err: ConfigCompositionException) -> str:
+    """Hydra's composition error in one line; a key the chosen algorithm lacks names the keys it has."""
+    cause = err.__cause__
+    object_type = getattr(cause, "object_type", None)
+    if isinstance(cause, OmegaConfBaseException) and object_type in ALGORITHMS.values():
+        options = ", ".join(sorted(f.name for f in fields(object_type)))
+        return f"{cause.full_key} is not an option of algo={object_type.name}; its options: {options}"
+    first, *rest = [line.strip() for line in str(err).splitlines() if line.strip()]
+    if isinstance(cause, OmegaConfBaseException):
+        return f"{first} {str(cause.msg).splitlines()[0]}"
+    if rest and rest[0].startswith("Available options"):  # a group option that does not exist
+        options = [o for o in rest[1:] if not o.startswith("Config search path") and "=" not in o]
+        return f"{first}; {rest[0].lower()} {', '.join(o for o in options if not o.endswith('_schema'))}"
+    return " ".join([first, *rest])
 
 
 def check_device(device: str, key: str = "device") -> None:

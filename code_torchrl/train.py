@@ -30,17 +30,16 @@ import hydra
 import torch
 from hydra.errors import ConfigCompositionException
 from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
-from code_torchrl.algorithms import ALGORITHMS, ExplorationConfig, Learner, TaskSpec, algo_config
+from code_torchrl.algorithms import ExplorationConfig, Learner, TaskSpec, algo_config
 from code_torchrl.buffer import MASK_KEY, EpisodeReplayBuffer
 from code_torchrl.checkpoint import load_checkpoint, save_checkpoint, save_json
-from code_torchrl.config import ConfigError, register_configs, validate
+from code_torchrl.config import ConfigError, composition_error, register_configs, validate
 from code_torchrl.environment import make_env
 from code_torchrl.evaluation import evaluate, summarise
 from code_torchrl.runfolder import CHECKPOINT, LEGACY_BUFFER, SUMMARY, RunFolder, buffer_name, remove_if_empty
@@ -461,22 +460,6 @@ def app(cfg: DictConfig) -> dict[str, Any]:
         f"  summary:     {Path(trainer.run_dir) / SUMMARY}"
     )
     return summary
-
-
-def composition_error(err: ConfigCompositionException) -> str:
-    """Hydra's composition error in one line; a key the chosen algorithm lacks names the keys it has."""
-    cause = err.__cause__
-    object_type = getattr(cause, "object_type", None)
-    if isinstance(cause, OmegaConfBaseException) and object_type in ALGORITHMS.values():
-        options = ", ".join(sorted(f.name for f in dataclasses.fields(object_type)))
-        return f"{cause.full_key} is not an option of algo={object_type.name}; its options: {options}"
-    first, *rest = [line.strip() for line in str(err).splitlines() if line.strip()]
-    if isinstance(cause, OmegaConfBaseException):
-        return f"{first} {str(cause.msg).splitlines()[0]}"
-    if rest and rest[0].startswith("Available options"):  # a group option that does not exist
-        options = [o for o in rest[1:] if not o.startswith("Config search path") and "=" not in o]
-        return f"{first}; {rest[0].lower()} {', '.join(o for o in options if not o.endswith('_schema'))}"
-    return " ".join([first, *rest])
 
 
 def main() -> None:
