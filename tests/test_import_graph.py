@@ -17,10 +17,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # source folder -> the package it is installed as (pyproject.toml's package-dir)
 PACKAGES = {"code_torchrl": "code_torchrl", "envs": "code_torchrl.envs", "losses": "code_torchrl.losses",
             "conf": "code_torchrl.conf"}
-# project-internal imports inside functions, each with its reason
-IN_FUNCTION = {
-    ("code_torchrl.envs.swarm", "code_torchrl.envs.render"): "rendering needs matplotlib only when asked for",
-}
+# project-internal imports inside functions, each with its reason (none today)
+IN_FUNCTION: dict[tuple[str, str], str] = {}
 
 
 def modules() -> dict[str, Path]:
@@ -134,6 +132,7 @@ def test_project_imports_sit_at_module_top_unless_stated():
     _, in_function = graph()
     unstated = sorted(set(in_function) - set(IN_FUNCTION))
     assert not unstated, f"imports inside functions without a stated reason: {unstated}"
+    assert not set(IN_FUNCTION) - set(in_function), "a stated in-function import is gone: drop its entry"
 
 
 def test_every_module_imports_first():
