@@ -10,11 +10,13 @@ from omegaconf import OmegaConf
 
 from code_torchrl.algorithms import ExplorationConfig, TaskSpec, algo_config
 from code_torchrl.checkpoint import save_checkpoint
+from code_torchrl.config import register_configs
 from code_torchrl.environment import make_env
 
 
 def write_untrained_checkpoint(path: Path, env: str = "3u2o", seed: int = 0) -> Path:
     """A checkpoint in code-train's format (config, learner state, actor spec) of an untrained learner."""
+    register_configs()  # the schema that conf/config.yaml composes onto
     with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
         cfg = compose("config", overrides=[f"env={env}", f"run_dir={path.parent}", f"seed={seed}"])
     torch.manual_seed(seed)
