@@ -155,13 +155,41 @@ class TaskRules:
     def swept_distances(self, s: SwarmState, uav_vel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Swept UAV–UAV [B, n, n] and UAV–obstacle [B, n, m] distances over the step; +inf for the pairs
         left out (a UAV with itself, arrived UAVs)."""
-        active = ~s.arrived
-        d_uo = swept_distance(s.uav_pos[:, :, None], uav_vel[:, :, None], s.obs_pos[:, None], s.obs_vel[:, None], self.dt)
-        d_uo = torch.where(active[:, :, None], d_uo, torch.inf)
-        d_uu = swept_distance(s.uav_pos[:, :, None], uav_vel[:, :, None], s.uav_pos[:, None], uav_vel[:, None], self.dt)
-        n = s.uav_pos.shape[1]
-        checked = active[:, :, None] & active[:, None, :] & ~torch.eye(n, dtype=torch.bool, device=d_uu.device)
+        return self._swept_pairs(s.uav_pos, uav_vel, s.obs_pos, s.obs_vel, ~s.arrived)
+
+    def _swept_pairs(self, uav_pos: torch.Tensor, uav_vel: torch.Tensor, obs_pos: torch.Tensor, obs_vel: torch.Tensor,
+                     active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`swept_distances` on tensors with any leading dimensions ``[..., n(, 2)]``, ``[..., m, 2]``."""
+        d_uo = swept_distance(uav_pos[..., :, None, :], uav_vel[..., :, None, :], obs_pos[..., None, :, :],
+                              obs_vel[..., None, :, :], self.dt)
+        d_uo = torch.where(active[..., :, None], d_uo, torch.inf)
+        d_uu = swept_distance(uav_pos[..., :, None, :], uav_vel[..., :, None, :], uav_pos[..., None, :, :],
+                              uav_vel[..., None, :, :], self.dt)
+        n = uav_pos.shape[-2]
+        checked = active[..., :, None] & active[..., None, :] & ~torch.eye(n, dtype=torch.bool, device=d_uu.device)
         return torch.where(checked, d_uu, torch.inf), d_uo
+
+    def step_margins(self, state: torch.Tensor, action: torch.Tensor, n_obstacles: int) -> torch.Tensor:
+        """[..., n, 2] how far each UAV's swept path of the step taken with ``action`` [..., n] from the
+        global ``state`` [..., S] (:meth:`observe`'s layout) stays outside the safety distances, in metres:
+        (nearest UAV − ``d_v2v``, nearest obstacle − ``d_obs``); negative is a collision, ``no_pair``
+        where there is nothing to meet. Differentiable in ``action`` (the critic's view of the cliff)."""
+        lead = torch.broadcast_shapes(state.shape[:-1], action.shape[:-1])
+        state, action = state.expand(*lead, state.shape[-1]), action.expand(*lead, action.shape[-1])
+        uav_pos, heading, active, obs_pos, obs_vel = self.decode_state(state, action.shape[-1], n_obstacles)
+        _, _, uav_vel = self._fly(heading, action, active)
+        d_uu, d_uo = self._swept_pairs(uav_pos, uav_vel, obs_pos, obs_vel, active)
+        nearest = [d.amin(-1) if d.shape[-1] else torch.full_like(heading, torch.inf) for d in (d_uu, d_uo)]
+        margins = torch.stack([nearest[0] - self.d_v2v, nearest[1] - self.d_obs], -1)
+        return margins.clamp_max(self.no_pair)
+
+    def _fly(self, heading: torch.Tensor, action: torch.Tensor, active: torch.Tensor
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(turn, new heading, velocity [..., n, 2]) for turning by ``action`` · ``max_turn`` (clamped to
+        [-1, 1]); UAVs that are not ``active`` (arrived) hover and ignore their actions."""
+        turn = action.clamp(-1.0, 1.0) * self.max_turn * active
+        heading = wrap_angle(heading + turn)
+        return turn, heading, unit(heading) * self.uav_speed * active.unsqueeze(-1)
 
     # ------------------------------------------------------------------ rewards
     def individual_reward(self, s: SwarmState, flown: torch.Tensor, turn: torch.Tensor) -> torch.Tensor:
@@ -241,14 +269,24 @@ class TaskRules:
             state = torch.cat([state, (1 - s.steps / self.max_steps).unsqueeze(1)], 1)
         return Observation(obs, visible, state)
 
+    def decode_state(self, state: torch.Tensor, n: int, m: int
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The inverse of :meth:`observe`'s global state [..., S] for the physics of a step: UAV positions
+        [..., n, 2], headings [..., n] (0 for an arrived UAV, which hovers), active [..., n] bool,
+        obstacle positions and velocities [..., m, 2] in metres and m/s."""
+        scale = torch.tensor(self.arena, device=state.device, dtype=state.dtype)
+        parts = state[..., : 6 * n + 4 * m].split([2 * n, 2 * n, 2 * n, 2 * m, 2 * m], -1)
+        uav_pos, velocity, _, obs_pos, obs_vel = (p.unflatten(-1, (-1, 2)) for p in parts)
+        active = velocity.square().sum(-1) > 0.25  # a unit heading vector, or zero once arrived
+        heading = torch.atan2(velocity[..., 1], velocity[..., 0])
+        return uav_pos * scale, heading, active, obs_pos * scale, obs_vel * self.uav_speed
+
     # ------------------------------------------------------------------ one step
     def step(self, s: SwarmState, action: torch.Tensor) -> tuple[SwarmState, StepResult]:
         """Turn by ``action`` [B, n] · ``max_turn`` (clamped to [-1, 1]), fly straight for ``dt``, then judge."""
         active = ~s.arrived  # arrived UAVs hover and ignore their actions
-        turn = action.clamp(-1.0, 1.0) * self.max_turn * active
-        heading = wrap_angle(s.uav_heading + turn)
+        turn, heading, uav_vel = self._fly(s.uav_heading, action, active)
         flown = unit(heading)
-        uav_vel = flown * self.uav_speed * active.unsqueeze(-1)
         d_uu, d_uo = self.swept_distances(s, uav_vel)
         collision = (d_uu < self.d_v2v).flatten(1).any(1) | (d_uo < self.d_obs).flatten(1).any(1)
         r_i = self.individual_reward(s, flown, turn)

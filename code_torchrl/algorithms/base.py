@@ -55,6 +55,9 @@ class TaskSpec:
     n_agents: int
     obs_shape: tuple[int, ...]
     state_dim: int
+    n_obstacles: int = 0
+    rules: Any = None  # the env's TaskRules, for critics that compute with the task's physics
+
 
     @property
     def obs_dim(self) -> int:
@@ -65,7 +68,8 @@ class TaskSpec:
         """The task of a swarm environment (bare or under transforms)."""
         base = env.base_env if isinstance(env, TransformedEnv) else env
         obs_shape = tuple(env.observation_spec["agents", "observation"].shape[2:])
-        return cls(n_agents=base.n_uavs, obs_shape=obs_shape, state_dim=base.state_dim)
+        return cls(n_agents=base.n_uavs, obs_shape=obs_shape, state_dim=base.state_dim,
+                   n_obstacles=base.n_obstacles, rules=base.rules)
 
 
 @dataclass

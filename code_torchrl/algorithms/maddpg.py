@@ -4,9 +4,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from code_torchrl.errors import check
+from code_torchrl.errors import ConfigError, check
 from code_torchrl.losses import MADDPGLoss
-from code_torchrl.models import FEATURES, CentralCritic, CriticEnsemble, make_features
+from code_torchrl.models import FEATURES, CentralCritic, CriticEnsemble, StepMarginFeatures, make_features
 
 from .base import ExplorationConfig, OffPolicyConfig, TaskSpec, register_algorithm
 from .learner import Learner
@@ -27,6 +27,9 @@ class MADDPGConfig(OffPolicyConfig):
     critic_features: str = "ego"  # algo.actor_features' choice for each agent's part of the joint observation
     critic_branch: int = 32  # width of each input branch of the centralised critic (the paper: 32)
     critic_depth: int = 1  # ReLU layers after the branches of the centralised critic (the paper: 1)
+    # the critic also sees each UAV's swept safety margins of the step under the joint action
+    # (models.StepMarginFeatures, computed from the global state; the paper's critic does not)
+    critic_margins: bool = False
     target_actor: bool = True
     twin_critic: bool = True
     target_noise: float = 0.2
@@ -44,10 +47,15 @@ class MADDPGConfig(OffPolicyConfig):
     def critic(self, task: TaskSpec) -> CentralCritic | CriticEnsemble:
         """The joint critic ``f_w(s, o, a)``, or two of them (``twin_critic``)."""
 
+        if self.critic_margins and (task.rules is None or not task.state_dim):
+            raise ConfigError("algo.critic_margins=true needs the swarm env's rules and global state; "
+                              f"this task has rules={task.rules!r}, state_dim={task.state_dim}")
+
         def one() -> CentralCritic:
+            margins = StepMarginFeatures(task.rules, task.n_agents, task.n_obstacles) if self.critic_margins else None
             return CentralCritic(task.n_agents, task.obs_dim, task.state_dim, branch_size=self.critic_branch,
                                  hidden_size=self.critic_hidden, depth=self.critic_depth,
-                                 features=make_features(self.critic_features, task.obs_shape))
+                                 features=make_features(self.critic_features, task.obs_shape), margins=margins)
 
         return CriticEnsemble([one(), one()]) if self.twin_critic else one()
 

@@ -5,7 +5,8 @@
 * :mod:`.exploration` - the paper's epsilon mix, COMA's categorical sampler, policies;
 * :mod:`.critics` - the paper's branch layout (:class:`BranchCritic`) and the critics
   built on it, twin critics (:class:`CriticEnsemble`);
-* :mod:`.features` - ego-frame observation features shared by actors and critics.
+* :mod:`.features` - ego-frame observation features shared by actors and critics, and the
+  step margins a centralised critic may see.
 
 Nothing here depends on the objectives in ``code_torchrl.losses``.
 """
@@ -22,7 +23,7 @@ from .critics import (
     upgrade_central_critic_keys,
 )
 from .exploration import AnnealedEpsilon, CategoricalExploration, EpsilonMixExploration, epsilon_mixed_probs, make_policy
-from .features import FEATURES, ClosestApproachFeatures, EgoFrameFeatures, make_features
+from .features import FEATURES, ClosestApproachFeatures, EgoFrameFeatures, StepMarginFeatures, make_features
 
 __all__ = [
     "ActorSpec",
@@ -41,6 +42,7 @@ __all__ = [
     "GRUActor",
     "GRUActorNet",
     "ShapleyCritic",
+    "StepMarginFeatures",
     "agent_one_hot",
     "build_actor",
     "epsilon_mixed_probs",

@@ -119,7 +119,9 @@ class CentralCritic(BranchCritic):
     mask]``: a masked action is 0 *and* has mask bit 0, since 0 is also the real action
     "straight ahead" (``None``: every action present). ``state_dim=None`` or 0 drops the
     state branch; ``features`` maps each agent's observation first (e.g. ego-frame features);
-    ``depth`` as for :class:`BranchCritic`.
+    ``depth`` as for :class:`BranchCritic`. ``margins`` (e.g.
+    :class:`~code_torchrl.models.StepMarginFeatures`) maps ``(state, action)`` to inputs
+    appended to the action branch (they vary with the action as it does).
     """
 
     def __init__(
@@ -133,17 +135,23 @@ class CentralCritic(BranchCritic):
         features: nn.Module | None = None,
         action_dim: int = 1,
         depth: int = 1,
+        margins: nn.Module | None = None,
     ):
         if int(n_agents) < 1 or int(obs_dim) < 1:
             raise ValueError(f"n_agents={n_agents!r}, obs_dim={obs_dim!r} are invalid; need ints >= 1")
         if not isinstance(action_dim, int) or action_dim < 1:
             raise ValueError(f"action_dim={action_dim!r} is invalid; expected an int >= 1")
         n, state_dim = int(n_agents), int(state_dim) if state_dim else 0
+        if margins is not None and (action_dim != 1 or not state_dim):
+            raise ValueError(f"margins need a scalar action and a state branch; got action_dim={action_dim!r}, "
+                             f"state_dim={state_dim!r}")
         obs_in = n * (features.out_dim if features is not None else int(obs_dim))
-        super().__init__([state_dim] * bool(state_dim) + [obs_in, (action_dim + 1) * n],
+        action_in = (action_dim + 1) * n + (margins.out_dim if margins is not None else 0)
+        super().__init__([state_dim] * bool(state_dim) + [obs_in, action_in],
                          branch_size=branch_size, hidden_size=hidden_size, depth=depth)
         self.n_agents, self.obs_dim, self.action_dim, self.state_dim = n, int(obs_dim), action_dim, state_dim
         self.features = features
+        self.margins = margins
 
     def forward(
         self,
@@ -163,6 +171,11 @@ class CentralCritic(BranchCritic):
         elif action_mask is None:
             action_mask = torch.ones_like(action)
         a = torch.cat([action, action_mask.to(action.dtype)], -1)
+        if self.margins is not None:
+            if state is None:
+                raise ValueError("this critic sees the step margins of the action: pass state [*, S]")
+            margins = self.margins(state, action * action_mask.to(action.dtype))
+            a = torch.cat([a.expand(*margins.shape[:-1], a.shape[-1]), margins], -1)
         if self.features is not None:
             per_agent = observation.unflatten(-1, (self.n_agents, *self.features.obs_shape))
             observation = self.features(per_agent).flatten(-2)

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["EgoFrameFeatures", "ClosestApproachFeatures", "FEATURES", "make_features"]
+__all__ = ["EgoFrameFeatures", "ClosestApproachFeatures", "FEATURES", "StepMarginFeatures", "make_features"]
 
 
 class EgoFrameFeatures(nn.Module):
@@ -89,3 +89,32 @@ def make_features(name: str, obs_shape: Sequence[int]) -> nn.Module | None:
     except KeyError:
         raise ValueError(f"features {name!r} are not available; allowed: {' | '.join(FEATURES)}") from None
     return None if builder is None else builder(obs_shape)
+
+
+class StepMarginFeatures(nn.Module):
+    """What a joint action does to the safety distances this step, for a centralised critic.
+
+    ``forward(state [*, S], action [*, n]) -> [*, 4 n]``: per UAV, the margins of
+    ``TaskRules.step_margins`` (nearest UAV − ``d_v2v``, nearest obstacle − ``d_obs``, metres,
+    negative = collision) as ``clamp(margin / scale, -1, 1)`` and ``sigmoid(margin / width)``.
+    A collision is a cliff in ``(s, a)``: the team reward falls by ``r_collide`` when a swept
+    distance crosses the safety distance, which a ReLU critic on raw positions smooths over
+    (docs/results.md, the critic's Q on colliding steps). Here the cliff is a threshold on one
+    input; the sigmoid makes it sharp, the clamped margin keeps a slope beyond it. A masked
+    action (the counterfactual baselines') counts as flying straight.
+    """
+
+    def __init__(self, rules, n_agents: int, n_obstacles: int, *, scale: float = 10.0, width: float = 1.0):
+        super().__init__()
+        if not hasattr(rules, "step_margins"):
+            raise ValueError(f"rules={rules!r} is invalid; expected the env's TaskRules")
+        if scale <= 0 or width <= 0:
+            raise ValueError(f"scale={scale!r}, width={width!r} are invalid; both must be > 0 (metres)")
+        self.rules, self.n_agents, self.n_obstacles = rules, int(n_agents), int(n_obstacles)
+        self.scale, self.width = float(scale), float(width)
+        self.out_dim = 4 * self.n_agents
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        margin = self.rules.step_margins(state, action, self.n_obstacles)  # [*, n, 2]
+        features = torch.cat([(margin / self.scale).clamp(-1.0, 1.0), torch.sigmoid(margin / self.width)], -1)
+        return features.flatten(-2)
