@@ -91,6 +91,10 @@ class TrainConfig:
     # metres added to env.d_obs and env.d_v2v in the training episodes only: validation and
     # test keep the task's distances (docs/results.md, "A safety margin in training")
     safety_margin: float = 0.0
+    # the policies fly through models.OneStepShield (collection, validation and test): each UAV's
+    # action is replaced when its next step would come within the safety distance + shield_buffer
+    shield: bool = False
+    shield_buffer: float = 1.0  # metres
 
 
 @dataclass
@@ -278,6 +282,7 @@ def validate(cfg: Any) -> None:
     _check(cfg.exploration.noise_std >= 0, "exploration.noise_std", cfg.exploration.noise_std, ">= 0")
     _check(cfg.train.collector_workers >= 0 and (cfg.train.collector_workers == 0 or cfg.train.num_envs % cfg.train.collector_workers == 0),
            "train.collector_workers", cfg.train.collector_workers, ">= 0 and dividing train.num_envs")
+    _check(cfg.train.shield_buffer >= 0.0, "train.shield_buffer", cfg.train.shield_buffer, "a float >= 0 (metres)")
     _check(cfg.train.safety_margin >= 0.0, "train.safety_margin", cfg.train.safety_margin, "a float >= 0 (metres)")
     _check(cfg.train.warmup_episodes >= 0, "train.warmup_episodes", cfg.train.warmup_episodes, ">= 0")
     _check(cfg.train.time_budget_s >= 0, "train.time_budget_s", cfg.train.time_budget_s, ">= 0 (0 = no limit)")

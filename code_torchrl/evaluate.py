@@ -51,6 +51,8 @@ from code_torchrl.evaluation import run_episodes
 from code_torchrl.planners import PLANNERS, ActorPolicy, Policy, make_planner
 from code_torchrl.runfolder import remove_if_empty
 
+SHIELD_PREFIX = "shield:"  # policies=[shield:PATH]: the checkpoint's actor through models.OneStepShield
+
 PAPER_TABLE2 = {
     "E2Coop (paper)": {"reaction_s": "0.48 ± 0.05", "energy": "134.88 ± 8.3", "d_u2o": "38.70", "d_u2u": "40.31", "collision": "0"},
     "CoDe (paper)": {"reaction_s": "0.007 ± 0.01", "energy": "75.93 ± 31.8", "d_u2o": "19.83", "d_u2u": "28.26", "collision": "3%"},
@@ -115,6 +117,8 @@ class PlannerConfigs:
 class EvalConfig:
     env: EnvConfig = field(default_factory=lambda: EnvConfig(name="3u2o", n_uavs=3, n_obstacles=2))
     policies: list[str] = field(default_factory=lambda: ["e2coop", "orca", "apf", "straight"])
+    # metres beyond the safety distances that a ``shield:PATH`` policy keeps (models.OneStepShield)
+    shield_buffer: float = 1.0
     planners: PlannerConfigs = field(default_factory=PlannerConfigs)
     reward: str = "ave"
     episodes: int = 100
@@ -195,9 +199,16 @@ def build_policy(spec: str, cfg: Any) -> Policy:
             return make_planner(spec, **kwargs)
         except ImportError as err:
             raise EvalError(str(err)) from None
-    config = check_checkpoint(spec, cfg.env.n_uavs, cfg.env.n_obstacles)
-    label = f"{config.get('algo', {}).get('name', 'actor')}:{spec}"
-    return ActorPolicy.from_checkpoint(spec, device=cfg.device, label=label)
+    path, shielded = checkpoint_of(spec)
+    config = check_checkpoint(path, cfg.env.n_uavs, cfg.env.n_obstacles)
+    name = config.get('algo', {}).get('name', 'actor') + ("+shield" if shielded else "")
+    return ActorPolicy.from_checkpoint(path, device=cfg.device, label=f"{name}:{path}",
+                                       shield_buffer=cfg.shield_buffer if shielded else None)
+
+
+def checkpoint_of(spec: str) -> tuple[str, bool]:
+    """(checkpoint path, flown through the one-step shield) of a policy spec ``PATH`` or ``shield:PATH``."""
+    return (spec[len(SHIELD_PREFIX):], True) if spec.startswith(SHIELD_PREFIX) else (spec, False)
 
 
 def check_policies(cfg: Any) -> None:
@@ -206,12 +217,14 @@ def check_policies(cfg: Any) -> None:
         raise EvalError("policies is empty; give at least one of " + " | ".join(PLANNERS) + " or a checkpoint path")
     for spec in cfg.policies:
         if spec not in PLANNERS:
-            check_checkpoint(spec, cfg.env.n_uavs, cfg.env.n_obstacles)
+            check_checkpoint(checkpoint_of(spec)[0], cfg.env.n_uavs, cfg.env.n_obstacles)
         elif spec == "orca":
             try:
                 import rvo2  # noqa: F401  (the optional orca extra: only checked for when asked for)
             except ImportError:
                 raise EvalError("policy 'orca' needs the RVO2 library: pip install -c constraints.txt -e '.[orca]'") from None
+    if not cfg.shield_buffer >= 0:
+        raise EvalError(f"shield_buffer={cfg.shield_buffer} is invalid; allowed: metres >= 0")
     if cfg.episodes < 1 or cfg.batch_envs < 1 or cfg.threads < 1:
         raise EvalError(f"episodes={cfg.episodes}, batch_envs={cfg.batch_envs}, threads={cfg.threads}: all must be >= 1")
 

@@ -42,6 +42,7 @@ from code_torchrl.checkpoint import load_checkpoint, save_checkpoint, save_json
 from code_torchrl.config import ConfigError, composition_error, register_configs, validate
 from code_torchrl.environment import make_env
 from code_torchrl.evaluation import evaluate, summarise
+from code_torchrl.models import CategoricalGRUActor, OneStepShield
 from code_torchrl.runfolder import CHECKPOINT, LEGACY_BUFFER, SUMMARY, RunFolder, buffer_name, remove_if_empty
 
 EPISODE_SCALARS = ("episode_reward", "success", "collision", "min_dist_u2o", "min_dist_u2u", "energy", "steps")
@@ -143,6 +144,13 @@ class Trainer:
         # the held-back test seeds are used once, for the final report of the chosen actor
         self.val_env = make_env(cfg, cfg.train.eval_episodes, cfg.train.validation_seed, self.learner.actor)
         self.test_env = make_env(cfg, cfg.train.eval_episodes, cfg.train.eval_seed, self.learner.actor)
+        if cfg.train.shield:
+            if isinstance(self.learner.actor, CategoricalGRUActor):
+                raise ConfigError(f"train.shield=true needs a continuous actor; algo={cfg.algo.name} picks heading "
+                                  "bins (its loss reads the bin it sampled)")
+            # the task's distances, not train.safety_margin's widened ones
+            self.learner.shield(OneStepShield(self.val_env.base_env.rules, cfg.env.n_uavs, cfg.env.n_obstacles,
+                                              buffer=cfg.train.shield_buffer))
         self.buffer = None if self.learner.on_policy else EpisodeReplayBuffer(
             cfg.algo.buffer_episodes, cfg.env.max_steps, cfg.algo.batch_episodes, keys=self.learner.loss.in_keys,
             device=cfg.device)

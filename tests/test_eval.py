@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_module
 
-from code_torchrl.evaluate import EvalError, run_evaluation
+from code_torchrl.evaluate import EvalError, build_policy, run_evaluation
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _checkpoints import write_untrained_checkpoint  # noqa: E402
@@ -166,3 +166,16 @@ def test_trajectory_figure_has_units_a_legend_and_its_own_command_name(tmp_path)
     bad = subprocess.run([sys.executable, "-m", "code_torchrl.figures", "policies=[nope]", f"out_dir={tmp_path}"],
                          capture_output=True, text=True, cwd=tmp_path, env=env)
     assert bad.returncode == 2 and bad.stderr.startswith("code-figure: error: ") and bad.stderr.count("\n") == 1
+
+
+def test_a_shielded_checkpoint_is_its_own_row(tmp_path, checkpoints):
+    ckpt = checkpoints["3u2o"]
+    cfg = eval_cfg(tmp_path, f"policies=[{ckpt},shield:{ckpt}]", "episodes=4", "batch_envs=4", "shield_buffer=3")
+    policy = build_policy(f"shield:{ckpt}", cfg)
+    assert policy.shield_buffer == 3.0 and build_policy(str(ckpt), cfg).shield_buffer is None
+    out = run_evaluation(cfg)
+    assert set(out["results"]) == {f"code:{ckpt}", f"code+shield:{ckpt}"}
+    with pytest.raises(EvalError, match="shield_buffer=-1.0 is invalid"):
+        run_evaluation(eval_cfg(tmp_path / "x", f"policies=[shield:{ckpt}]", "shield_buffer=-1", "episodes=2"))
+    with pytest.raises(EvalError, match="neither a planner"):
+        run_evaluation(eval_cfg(tmp_path / "y", f"policies=[shield:{tmp_path / 'nope.pt'}]", "episodes=2"))

@@ -6,7 +6,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.objectives import HardUpdate, LossModule, SoftUpdate
 
 from code_torchrl.models import AnnealedEpsilon, GRUActor, make_policy, upgrade_central_critic_keys
@@ -60,6 +60,12 @@ class Learner:
             grad_clip=grad_clip,
             on_policy=on_policy,
         )
+
+    def shield(self, shield: TensorDictModuleBase) -> None:
+        """Both policies act through ``shield`` (e.g. :class:`~code_torchrl.models.OneStepShield`)
+        after the actor and the exploration: the collector stores the shielded actions."""
+        self.policy = TensorDictSequential(self.policy, shield)
+        self.eval_policy = TensorDictSequential(self.eval_policy, shield)
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """One gradient step on ``batch`` and one step of the target updater."""

@@ -5,6 +5,7 @@
 * :mod:`.exploration` - the paper's epsilon mix, COMA's categorical sampler, policies;
 * :mod:`.critics` - the paper's branch layout (:class:`BranchCritic`) and the critics
   built on it, twin critics (:class:`CriticEnsemble`);
+* :mod:`.shield` - the one-step safety shield that may follow the actor;
 * :mod:`.features` - ego-frame observation features shared by actors and critics, and the
   step margins a centralised critic may see.
 
@@ -23,6 +24,7 @@ from .critics import (
     upgrade_central_critic_keys,
 )
 from .exploration import AnnealedEpsilon, CategoricalExploration, EpsilonMixExploration, epsilon_mixed_probs, make_policy
+from .shield import OneStepShield
 from .features import FEATURES, ClosestApproachFeatures, EgoFrameFeatures, StepMarginFeatures, make_features
 
 __all__ = [
@@ -41,6 +43,7 @@ __all__ = [
     "FEATURES",
     "GRUActor",
     "GRUActorNet",
+    "OneStepShield",
     "ShapleyCritic",
     "StepMarginFeatures",
     "agent_one_hot",

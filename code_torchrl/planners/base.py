@@ -26,10 +26,10 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
 from code_torchrl.environment import base_env
-from code_torchrl.models import GRUActor, make_policy
+from code_torchrl.models import GRUActor, OneStepShield, make_policy
 from code_torchrl.trained_actor import load_actor
 
 ACTION_KEY = ("agents", "action")
@@ -135,7 +135,8 @@ class ActorPolicy(Policy):
 
     name = "actor"
 
-    def __init__(self, actor: GRUActor, config: dict | None = None, label: str | None = None) -> None:
+    def __init__(self, actor: GRUActor, config: dict | None = None, label: str | None = None,
+                 shield_buffer: float | None = None) -> None:
         super().__init__()
         self.actor = actor
         self.config = config or {}
@@ -144,11 +145,22 @@ class ActorPolicy(Policy):
         self.out_keys = list(self.module.out_keys)
         if label:
             self.name = label
+        # with a buffer, the actor flies through models.OneStepShield, built from the bound env's rules
+        self.shield_buffer = shield_buffer
+        self.needs_env = shield_buffer is not None
 
     @classmethod
-    def from_checkpoint(cls, path: str, device: str = "cpu", label: str | None = None) -> "ActorPolicy":
+    def from_checkpoint(cls, path: str, device: str = "cpu", label: str | None = None,
+                        shield_buffer: float | None = None) -> "ActorPolicy":
         actor, config = load_actor(str(path), device=device)
-        return cls(actor, config, label=label)
+        return cls(actor, config, label=label, shield_buffer=shield_buffer)
+
+    def bind(self, env: Any) -> "Policy":
+        super().bind(env)
+        if self.shield_buffer is not None:
+            shield = OneStepShield(self.env.rules, self.env.n_uavs, self.env.n_obstacles, buffer=self.shield_buffer)
+            self.module = TensorDictSequential(make_policy(self.actor), shield)
+        return self
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         out = self.module(tensordict)

@@ -1,0 +1,81 @@
+"""A one-step safety shield after the actor: each UAV checks its own next step against what it senses.
+
+The trained actors collide where the critic's value falls off a cliff: one metre closer than
+the safety distance costs the whole mission, and a deterministic policy gradient sees no
+slope there (docs/results.md). The shield is the classical answer (Alshiekh et al., "Safe
+Reinforcement Learning via Shielding", AAAI 2018; Dalal et al., "Safe Exploration in
+Continuous Action Spaces", 2018, a one-step safety layer): it keeps the actor's action
+unless that action's swept path of the coming step comes within the safety distance plus
+``buffer`` of a sensed object, and then takes the candidate turn nearest to the actor's
+that keeps the distance (or, if none does, the one that keeps the most). It is decentralised
+like the actor: a UAV uses only its own observation and assumes that every sensed object
+keeps its observed velocity for the step (exact for the obstacles; the other UAVs may turn).
+Written by hand because it is the task's swept-distance rule (``envs/physics.py``) applied
+to one UAV's observation; no library offers it.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from code_torchrl.envs.physics import swept_distance
+
+__all__ = ["OneStepShield"]
+
+
+class OneStepShield(TensorDictModuleBase):
+    """Rewrites ``("agents", "action")`` [*, n, 1] from ``("agents", "observation")`` [*, n, V, 4, 2].
+
+    ``rules``: the env's :class:`~code_torchrl.envs.TaskRules` (speeds, distances, ranges);
+    ``candidates``: how many turns from full left to full right are checked besides the
+    actor's; ``buffer``: metres kept beyond ``d_v2v`` / ``d_obs``. After a call,
+    ``last_overridden`` counts the UAV decisions the shield changed.
+    """
+
+    def __init__(self, rules, n_agents: int, n_obstacles: int, *, candidates: int = 21, buffer: float = 1.0):
+        super().__init__()
+        if not isinstance(candidates, int) or candidates < 2:
+            raise ValueError(f"candidates={candidates!r} is invalid; allowed: an int >= 2")
+        if not buffer >= 0.0:
+            raise ValueError(f"buffer={buffer!r} is invalid; allowed: metres >= 0")
+        self.rules, self.buffer = rules, float(buffer)
+        self.in_keys = [("agents", "observation"), ("agents", "action")]
+        self.out_keys = [("agents", "action")]
+        safe = [rules.d_v2v] * (int(n_agents) - 1) + [rules.d_obs] * int(n_obstacles)
+        self.register_buffer("safe_distance", torch.tensor(safe))  # per sensed row after the ego's
+        self.register_buffer("turns", torch.linspace(-1.0, 1.0, candidates))
+        self.last_overridden = 0
+
+    def margins(self, observation: torch.Tensor, turns: torch.Tensor) -> torch.Tensor:
+        """[*, n, K]: for each UAV and candidate action ``turns`` [*, n, K], the smallest swept distance
+        of its coming step to a sensed object minus that object's safety distance (+inf: nothing sensed)."""
+        rules = self.rules
+        ego_velocity = observation[..., 0, 1, :]  # unit heading, zero once arrived
+        active = ego_velocity.square().sum(-1) > 0.25
+        heading = torch.atan2(ego_velocity[..., 1], ego_velocity[..., 0])
+        _, _, velocity = rules._fly(heading.unsqueeze(-1), turns, active.unsqueeze(-1))  # [*, n, K, 2]
+        rows = observation[..., 1:, :, :]  # [*, n, V - 1, 4, 2]; unsensed rows are zero
+        sensed = rows.flatten(-2).abs().sum(-1) > 0
+        relative = rows[..., 0, :] * rules.sensing_range
+        object_velocity = rows[..., 1, :] * rules.uav_speed
+        d = swept_distance(torch.zeros_like(relative[..., :1, None, :]), velocity.unsqueeze(-2),
+                           relative.unsqueeze(-3), object_velocity.unsqueeze(-3), rules.dt)  # [*, n, K, V - 1]
+        d = torch.where(sensed.unsqueeze(-2), d - self.safe_distance, torch.inf)
+        return d.amin(-1)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get(self.in_keys[0])
+        action = tensordict.get(self.in_keys[1])  # [*, n, 1]
+        actor = action[..., 0].clamp(-1.0, 1.0)
+        turns = torch.cat([actor.unsqueeze(-1), self.turns.expand(*actor.shape, -1)], -1)  # [*, n, 1 + K]
+        margin = self.margins(observation, turns)
+        safe = margin >= self.buffer
+        nearest = torch.where(safe, -(turns - actor.unsqueeze(-1)).abs(), -torch.inf).argmax(-1)
+        choice = torch.where(safe.any(-1), nearest, margin.argmax(-1))
+        arrived = observation[..., 0, 1, :].square().sum(-1) <= 0.25  # hovers; its action is ignored
+        keep = safe[..., 0] | arrived
+        chosen = torch.where(keep, actor, turns.gather(-1, choice.unsqueeze(-1)).squeeze(-1))
+        self.last_overridden = int((~keep).sum())
+        return tensordict.set(self.out_keys[0], torch.where(keep.unsqueeze(-1), action, chosen.unsqueeze(-1)))
