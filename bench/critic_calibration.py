@@ -10,7 +10,10 @@ steps before each episode's end it reports, by how the episode ended, the critic
 termination under the mission objective, so nothing is bootstrapped). A critic that fits
 the successes but not the collisions ranks a doomed joint action as a good one, and the
 actor, which climbs the critic, has no reason to turn away: that is what the success and
-collision rates alone cannot tell apart from a weak actor.
+collision rates alone cannot tell apart from a weak actor. For the collided episodes it
+then asks whether the collision was avoidable at each of those steps: whether some joint
+action on a grid flies the step without a collision (``TaskRules.step_margins``), and
+how the critic rates the best such action against the one flown.
 """
 from __future__ import annotations
 
@@ -76,7 +79,40 @@ def calibration(checkpoint: str, episodes: int, seed: int, lookback: int) -> dic
                           "q": float(q[rows[pick], tt].mean()) if pick.any() else float("nan"),
                           "return": float(returns[rows[pick], tt].mean()) if pick.any() else float("nan")})
         report[name] = table
+    report["avoidable"] = _avoidable(loss, env.base_env.rules, cfg.env.n_obstacles, rollout, outcome["collision"], end,
+                                     lookback) if n <= MAX_GRID_AGENTS else []
     return report
+
+
+GRID = 21  # candidate actions per UAV, evenly spaced over [-1, 1]
+MAX_GRID_AGENTS = 4  # GRID ** n joint actions per state
+
+
+def _avoidable(loss, rules, n_obstacles: int, rollout, collided: torch.Tensor, end: torch.Tensor,
+               lookback: int) -> list[dict[str, float]]:
+    """For the steps ``k`` before each collision: the share of states with a joint action (on a grid)
+    whose step collides with nothing, the critic's Q of the flown joint action and of the best such one."""
+    n = rollout["agents", "action"].shape[-2]
+    grid = torch.linspace(-1.0, 1.0, GRID)
+    joint = torch.stack(torch.meshgrid(*[grid] * n, indexing="ij"), -1).reshape(-1, n)  # [J, n]
+    table = []
+    for k in range(lookback):
+        states, found, q_flown, q_safe = 0, 0, [], []
+        for b in torch.nonzero(collided & (end - k >= 0)).flatten().tolist():
+            t = int(end[b]) - k
+            state, obs = rollout["state"][b, t], rollout["agents", "observation"][b, t].reshape(1, -1)
+            flown = rollout["agents", "action"][b, t].reshape(1, n)
+            safe = (rules.step_margins(state.expand(len(joint), -1), joint, n_obstacles) >= 0).flatten(1).all(1)
+            with torch.no_grad(), loss.value_network_params.to_module(loss.value_network):
+                q = loss.value_network(state.expand(len(joint), -1), obs.expand(len(joint), -1), joint)[..., 0]
+                q_flown.append(float(loss.value_network(state[None], obs, flown)[..., 0]))
+            states += 1
+            if bool(safe.any()):
+                found += 1
+                q_safe.append(float(q[safe].max()))
+        mean = lambda v: sum(v) / len(v) if v else float("nan")  # noqa: E731
+        table.append({"k": k, "count": states, "avoidable": found, "q_flown": mean(q_flown), "q_best_safe": mean(q_safe)})
+    return table
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -96,10 +132,19 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{args.checkpoint}: {args.episodes} episodes, deterministic actor, critic member 0")
     print("| episode ended by | steps before the end | transitions | critic Q (mean) | discounted return (mean) |")
     print("|---|---|---|---|---|")
-    for name, table in report.items():
-        for row in table:
+    for name in OUTCOMES:
+        for row in report[name]:
             if row["count"]:
                 print(f"| {name} | {row['k']} | {row['count']} | {row['q']:+.1f} | {row['return']:+.1f} |")
+    if report["avoidable"]:
+        print(f"\nCollided episodes: could another joint action ({GRID} per UAV over [-1, 1]) have flown that step "
+              "without a collision, and what does the critic make of it?")
+        print("| steps before the collision | states | with a collision-free joint action | critic Q, flown | "
+              "critic Q, best collision-free |")
+        print("|---|---|---|---|---|")
+        for row in report["avoidable"]:
+            if row["count"]:
+                print(f"| {row['k']} | {row['count']} | {row['avoidable']} | {row['q_flown']:+.1f} | {row['q_best_safe']:+.1f} |")
 
 
 if __name__ == "__main__":

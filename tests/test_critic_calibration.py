@@ -28,11 +28,14 @@ def test_returns_are_discounted_to_each_episode_end():
 def test_an_untrained_swarm_reports_its_collisions(tmp_path):
     ckpt = write_untrained_checkpoint(tmp_path / "checkpoint.pt", env="3u2o")
     report = calib.calibration(str(ckpt), episodes=16, seed=5, lookback=2)
-    assert set(report) == set(calib.OUTCOMES)
+    assert set(report) == {*calib.OUTCOMES, "avoidable"}
     assert sum(report[name][0]["count"] for name in calib.OUTCOMES) == 16  # every episode ends one way
     collided = report["collision"][0]
     assert collided["count"] > 0 and math.isfinite(collided["q"])
     assert collided["return"] < -5.0  # the collision step pays r_collide
+    avoid = report["avoidable"][0]
+    assert avoid["count"] == collided["count"] and 0 < avoid["avoidable"] <= avoid["count"]
+    assert math.isfinite(avoid["q_flown"]) and math.isfinite(avoid["q_best_safe"])
 
 
 def test_bad_arguments_are_one_line_errors(tmp_path):
