@@ -152,6 +152,10 @@ class TaskRules:
         both = torch.nan_to_num(torch.stack([d_uu, d_uo]).sqrt(), posinf=self.no_pair)
         return both[0], both[1]
 
+    def swept(self, p_a: torch.Tensor, v_a: torch.Tensor, p_b: torch.Tensor, v_b: torch.Tensor) -> torch.Tensor:
+        """:func:`~code_torchrl.envs.physics.swept_distance` over one step of this task (``dt``)."""
+        return swept_distance(p_a, v_a, p_b, v_b, self.dt)
+
     def swept_distances(self, s: SwarmState, uav_vel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Swept UAV–UAV [B, n, n] and UAV–obstacle [B, n, m] distances over the step; +inf for the pairs
         left out (a UAV with itself, arrived UAVs)."""

@@ -10,8 +10,9 @@ unless that action's swept path of the coming step comes within the safety dista
 that keeps the distance (or, if none does, the one that keeps the most). It is decentralised
 like the actor: a UAV uses only its own observation and assumes that every sensed object
 keeps its observed velocity for the step (exact for the obstacles; the other UAVs may turn).
-Written by hand because it is the task's swept-distance rule (``envs/physics.py``) applied
-to one UAV's observation; no library offers it.
+Written by hand because it is the task's swept-distance rule (``TaskRules.swept``) applied
+to one UAV's observation; no library offers it. The rules come from the env, so the
+networks' layer imports nothing of the project.
 """
 
 from __future__ import annotations
@@ -19,8 +20,6 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-
-from code_torchrl.envs.physics import swept_distance
 
 __all__ = ["OneStepShield"]
 
@@ -60,8 +59,8 @@ class OneStepShield(TensorDictModuleBase):
         sensed = rows.flatten(-2).abs().sum(-1) > 0
         relative = rows[..., 0, :] * rules.sensing_range
         object_velocity = rows[..., 1, :] * rules.uav_speed
-        d = swept_distance(torch.zeros_like(relative[..., :1, None, :]), velocity.unsqueeze(-2),
-                           relative.unsqueeze(-3), object_velocity.unsqueeze(-3), rules.dt)  # [*, n, K, V - 1]
+        d = rules.swept(torch.zeros_like(relative[..., :1, None, :]), velocity.unsqueeze(-2),
+                        relative.unsqueeze(-3), object_velocity.unsqueeze(-3))  # [*, n, K, V - 1]
         d = torch.where(sensed.unsqueeze(-2), d - self.safe_distance, torch.inf)
         return d.amin(-1)
 
