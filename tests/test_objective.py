@@ -34,6 +34,7 @@ def test_presets_set_scenario_and_budget():
     assert (cfg.env.name, cfg.env.n_uavs, cfg.env.n_obstacles, cfg.train.episodes) == ("3u2o", 3, 2, 6000)
     assert cfg.env.timeout == "terminate"  # the preset keeps the objective
     assert cfg.algo.updates_per_episode == 2 and _compose().algo.updates_per_episode == 1
+    assert cfg.train.shield and not _compose().train.shield and not _compose("+preset=2u1o").train.shield
     assert _compose("+preset=2u1o").train.episodes == 3000
 
 

@@ -2,11 +2,13 @@
 # 3U2O with the budget of its reported results (docs/results.md, "The mission objective"):
 #   make train ARGS="+preset=3u2o"          # or: code-train +preset=3u2o seed=1
 # Two gradient updates per collected episode: 3U2O's learner is short of updates at one.
+# The policies fly through the one-step safety shield (models.OneStepShield), in training too.
 defaults:
   - override /env: 3u2o
 
 train:
   episodes: 6000
+  shield: true
 exploration:
   anneal_episodes: 4000
 algo:
