@@ -138,6 +138,7 @@ class FigureConfig:
     reward: str = "ave"
     seed: int = 20_240_000
     times: list[float] = field(default_factory=lambda: [5.0, 10.0, 15.0])
+    shield_buffer: float = 1.0  # as code-eval's, for ``shield:PATH`` policies
     gif: bool = True
     fps: int = 4
     zoom: bool = True
