@@ -79,8 +79,8 @@ def calibration(checkpoint: str, episodes: int, seed: int, lookback: int) -> dic
                           "q": float(q[rows[pick], tt].mean()) if pick.any() else float("nan"),
                           "return": float(returns[rows[pick], tt].mean()) if pick.any() else float("nan")})
         report[name] = table
-    report["avoidable"] = _avoidable(loss, env.base_env.rules, cfg.env.n_obstacles, rollout, outcome["collision"], end,
-                                     lookback) if n <= MAX_GRID_AGENTS else []
+    report["avoidable"] = _avoidable(loss, env.base_env.rules, cfg.env.n_obstacles, rollout, q, outcome["collision"],
+                                     end, lookback) if n <= MAX_GRID_AGENTS else []
     return report
 
 
@@ -88,10 +88,11 @@ GRID = 21  # candidate actions per UAV, evenly spaced over [-1, 1]
 MAX_GRID_AGENTS = 4  # GRID ** n joint actions per state
 
 
-def _avoidable(loss, rules, n_obstacles: int, rollout, collided: torch.Tensor, end: torch.Tensor,
-               lookback: int) -> list[dict[str, float]]:
+def _avoidable(loss, rules, n_obstacles: int, rollout, q_flown_all: torch.Tensor, collided: torch.Tensor,
+               end: torch.Tensor, lookback: int) -> list[dict[str, float]]:
     """For the steps ``k`` before each collision: the share of states with a joint action (on a grid)
-    whose step collides with nothing, the critic's Q of the flown joint action and of the best such one."""
+    whose step collides with nothing, the critic's Q of the flown joint action (``q_flown_all [B, T]``,
+    already evaluated) and of the best such one."""
     n = rollout["agents", "action"].shape[-2]
     grid = torch.linspace(-1.0, 1.0, GRID)
     joint = torch.stack(torch.meshgrid(*[grid] * n, indexing="ij"), -1).reshape(-1, n)  # [J, n]
@@ -101,11 +102,10 @@ def _avoidable(loss, rules, n_obstacles: int, rollout, collided: torch.Tensor, e
         for b in torch.nonzero(collided & (end - k >= 0)).flatten().tolist():
             t = int(end[b]) - k
             state, obs = rollout["state"][b, t], rollout["agents", "observation"][b, t].reshape(1, -1)
-            flown = rollout["agents", "action"][b, t].reshape(1, n)
             safe = (rules.step_margins(state.expand(len(joint), -1), joint, n_obstacles) >= 0).flatten(1).all(1)
             with torch.no_grad(), loss.value_network_params.to_module(loss.value_network):
                 q = loss.value_network(state.expand(len(joint), -1), obs.expand(len(joint), -1), joint)[..., 0]
-                q_flown.append(float(loss.value_network(state[None], obs, flown)[..., 0]))
+            q_flown.append(float(q_flown_all[b, t]))
             states += 1
             if bool(safe.any()):
                 found += 1

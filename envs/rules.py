@@ -281,9 +281,15 @@ class TaskRules:
         scale = torch.tensor(self.arena, device=state.device, dtype=state.dtype)
         parts = state[..., : 6 * n + 4 * m].split([2 * n, 2 * n, 2 * n, 2 * m, 2 * m], -1)
         uav_pos, velocity, _, obs_pos, obs_vel = (p.unflatten(-1, (-1, 2)) for p in parts)
-        active = velocity.square().sum(-1) > 0.25  # a unit heading vector, or zero once arrived
-        heading = torch.atan2(velocity[..., 1], velocity[..., 0])
+        heading, active = self.heading_of(velocity)
         return uav_pos * scale, heading, active, obs_pos * scale, obs_vel * self.uav_speed
+
+    @staticmethod
+    def heading_of(velocity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(heading [...], active [...] bool) of an observed UAV velocity [..., 2] (in UAV speeds): a unit
+        heading vector while flying, zero once arrived (the heading is then 0)."""
+        active = velocity.square().sum(-1) > 0.25
+        return torch.atan2(velocity[..., 1], velocity[..., 0]), active
 
     # ------------------------------------------------------------------ one step
     def step(self, s: SwarmState, action: torch.Tensor) -> tuple[SwarmState, StepResult]:

@@ -50,10 +50,11 @@ class OneStepShield(TensorDictModuleBase):
     def margins(self, observation: torch.Tensor, turns: torch.Tensor) -> torch.Tensor:
         """[*, n, K]: for each UAV and candidate action ``turns`` [*, n, K], the smallest swept distance
         of its coming step to a sensed object minus that object's safety distance (+inf: nothing sensed)."""
+        return self._margins(observation, *self.rules.heading_of(observation[..., 0, 1, :]), turns)
+
+    def _margins(self, observation: torch.Tensor, heading: torch.Tensor, active: torch.Tensor,
+                 turns: torch.Tensor) -> torch.Tensor:
         rules = self.rules
-        ego_velocity = observation[..., 0, 1, :]  # unit heading, zero once arrived
-        active = ego_velocity.square().sum(-1) > 0.25
-        heading = torch.atan2(ego_velocity[..., 1], ego_velocity[..., 0])
         _, _, velocity = rules._fly(heading.unsqueeze(-1), turns, active.unsqueeze(-1))  # [*, n, K, 2]
         rows = observation[..., 1:, :, :]  # [*, n, V - 1, 4, 2]; unsensed rows are zero
         sensed = rows.flatten(-2).abs().sum(-1) > 0
@@ -69,12 +70,12 @@ class OneStepShield(TensorDictModuleBase):
         action = tensordict.get(self.in_keys[1])  # [*, n, 1]
         actor = action[..., 0].clamp(-1.0, 1.0)
         turns = torch.cat([actor.unsqueeze(-1), self.turns.expand(*actor.shape, -1)], -1)  # [*, n, 1 + K]
-        margin = self.margins(observation, turns)
+        heading, active = self.rules.heading_of(observation[..., 0, 1, :])
+        margin = self._margins(observation, heading, active, turns)
         safe = margin >= self.buffer
         nearest = torch.where(safe, -(turns - actor.unsqueeze(-1)).abs(), -torch.inf).argmax(-1)
         choice = torch.where(safe.any(-1), nearest, margin.argmax(-1))
-        arrived = observation[..., 0, 1, :].square().sum(-1) <= 0.25  # hovers; its action is ignored
-        keep = safe[..., 0] | arrived
-        chosen = torch.where(keep, actor, turns.gather(-1, choice.unsqueeze(-1)).squeeze(-1))
+        keep = safe[..., 0] | ~active  # an arrived UAV hovers; its action is ignored
+        chosen = turns.gather(-1, choice.unsqueeze(-1))
         self.last_overridden = int((~keep).sum())
-        return tensordict.set(self.out_keys[0], torch.where(keep.unsqueeze(-1), action, chosen.unsqueeze(-1)))
+        return tensordict.set(self.out_keys[0], torch.where(keep.unsqueeze(-1), action, chosen))
