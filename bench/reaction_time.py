@@ -11,6 +11,9 @@ step:
   sequences of real 3U2O episodes flown by the actor;
 - eager actor: the same step through the ``nn.Module`` (``OnboardActor``), and the whole
   swarm's ``GRUActor`` TensorDict policy call divided by the number of UAVs;
+- exported actor + shield: the same exported step with the one-step safety shield after the
+  actor (``python -m code_torchrl.export CKPT DIR --shield``; what ``+preset=3u2o`` flies),
+  ONNX Runtime and TorchScript;
 - E2Coop: the policy call of our vectorised E2Coop (``--e2coop-variant``, default the
   authors' algorithm; 200 particles × 100 iterations) on 3U2O episodes in one
   environment, divided by the number of UAVs that ran the particle swarm in that call,
@@ -42,7 +45,7 @@ sys.path.insert(0, str(REPO))
 from code_torchrl.envs import SwarmAvoidanceEnv  # noqa: E402
 from code_torchrl.evaluate import cpu_model  # noqa: E402
 from code_torchrl.export import OnboardActor, export_onnx, export_torchscript, load_torchscript, onnx_session  # noqa: E402
-from code_torchrl.models import GRUActor  # noqa: E402
+from code_torchrl.models import GRUActor, OneStepShield  # noqa: E402
 from code_torchrl.planners import ActorPolicy, E2CoopPolicy  # noqa: E402
 from code_torchrl.trained_actor import load_actor  # noqa: E402
 
@@ -150,6 +153,7 @@ def main(argv=None) -> None:
     ap.add_argument("--e2coop-variant", choices=("authors", "project"), default="authors",
                     help="E2Coop as its authors' code runs (default) or the project's earlier variant")
     ap.add_argument("--seed", type=int, default=20240000)
+    ap.add_argument("--shield-buffer", type=float, default=1.0, help="metres the shield of the shielded rows keeps")
     ap.add_argument("--write-docs", metavar="PERFORMANCE_MD", help="write the results under '## Reaction time'")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -166,6 +170,7 @@ def main(argv=None) -> None:
         source = "an untrained 3U2O actor (timing does not depend on the weights)"
 
     sequences, swarm_calls = actor_episodes(actor, args.actor_episodes, args.seed)
+    shield = OneStepShield(make_env(3, 2, 1, args.seed).base_env.rules, 3, 2, buffer=args.shield_buffer).eval()
     onboard = OnboardActor(actor).eval()
     h0 = torch.zeros(1, onboard.hidden_size)
     with tempfile.TemporaryDirectory() as tmp:
@@ -179,9 +184,19 @@ def main(argv=None) -> None:
 
         time_step_fn(ort_step, np_seq[:3], h0_np, 1)  # warm-up
         t_onnx = time_step_fn(ort_step, np_seq, h0_np, args.repeats)
+        shielded = onnx_session(export_onnx(actor, Path(tmp) / "shielded.onnx", shield=shield), threads=1)
+
+        def ort_shielded(o, h):
+            return shielded.run(None, {"observation": o, "hidden": h})
+
+        time_step_fn(ort_shielded, np_seq[:3], h0_np, 1)
+        t_onnx_shield = time_step_fn(ort_shielded, np_seq, h0_np, args.repeats)
+        ts_shield = load_torchscript(export_torchscript(actor, Path(tmp) / "shielded.pt", shield=shield))
         with torch.inference_mode():
             time_step_fn(ts, sequences[:3], h0, 2)
             t_ts = time_step_fn(ts, sequences, h0, args.repeats)
+            time_step_fn(ts_shield, sequences[:3], h0, 2)
+            t_ts_shield = time_step_fn(ts_shield, sequences, h0, args.repeats)
             time_step_fn(onboard, sequences[:3], h0, 1)
             t_eager = time_step_fn(onboard, sequences, h0, args.repeats)
     t_e2, t_idle = e2coop_times(args.e2coop_episodes, args.seed, args.particles, args.iterations, args.e2coop_variant)
@@ -190,6 +205,8 @@ def main(argv=None) -> None:
         "CoDe actor, ONNX Runtime (1 thread)": stats_ms(t_onnx),
         "CoDe actor, TorchScript (1 thread)": stats_ms(t_ts),
         "CoDe actor, eager `OnboardActor` (nn.Module)": stats_ms(t_eager),
+        f"CoDe actor + one-step shield ({args.shield_buffer:g} m), ONNX Runtime (1 thread)": stats_ms(t_onnx_shield),
+        f"CoDe actor + one-step shield ({args.shield_buffer:g} m), TorchScript (1 thread)": stats_ms(t_ts_shield),
         "CoDe actor, eager `GRUActor` TensorDict policy (swarm call / 3)": stats_ms(swarm_calls),
         f"E2Coop (ours, {args.e2coop_variant} variant, {args.particles} particles × {args.iterations} iterations), "
         "call / avoiding UAVs in it": stats_ms(t_e2),
@@ -220,7 +237,8 @@ def main(argv=None) -> None:
         "| *paper, Table 2: E2Coop* | — | 480 (0.48 ± 0.05 s) | — | — |",
         "",
         f"E2Coop / exported actor (ONNX Runtime), p50: **{ratio:,.0f}×** (paper: 480 / 7 ≈ 69×). "
-        f"Target: exported actor p50 ≤ 0.05 ms — {'met' if rows['CoDe actor, ONNX Runtime (1 thread)']['p50'] <= 0.05 else 'NOT met'}; "
+        f"Target: exported actor p50 ≤ 0.05 ms — {'met' if rows['CoDe actor, ONNX Runtime (1 thread)']['p50'] <= 0.05 else 'NOT met'} "
+        f"(with the shield: {rows[next(k for k in rows if k.startswith('CoDe actor + one-step shield'))]['p50']:.3f} ms); "
         f"≥ 1000× faster than our E2Coop — {'met' if ratio >= 1000 else 'NOT met'}.",
         "The paper's figures come from other hardware and implementations (and its E2Coop is MATLAB); they are "
         "shown for scale only.", "",

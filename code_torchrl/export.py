@@ -7,9 +7,14 @@ A UAV runs the shared actor on its own observation, one step at a time:
 with ``N = 1`` onboard (any ``N`` works: a ground station can run several UAVs), ``H = 32``
 and a zero hidden state at the start of an episode. The exported graph is exactly the
 actor's feature map (if any, e.g. ``EgoFrameFeatures``) followed by ``GRUActorNet``
-(encoder → one GRU step → head → tanh); it holds no episode logic.
+(encoder → one GRU step → head → tanh), and for a run trained through the one-step safety
+shield (``train.shield=true``, as ``+preset=3u2o``) the shield after it: such an actor leans on
+the shield and flies poorly alone (docs/results.md), so the shield goes where the actor goes
+unless ``--no-shield`` says otherwise. It holds no episode logic. ``export.json`` beside the
+files says what the graph holds.
 
     python -m code_torchrl.export runs/3u2o-ave/code/seed0/checkpoint.pt exported/   # writes actor.pt + actor.onnx
+    python -m code_torchrl.export CKPT exported/ --shield --shield-buffer 2         # the shield after any actor
 
 Runtime use:
 
@@ -20,6 +25,7 @@ Runtime use:
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import warnings
 from pathlib import Path
@@ -28,7 +34,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from code_torchrl.models import GRUActor
+from code_torchrl.config import saved_config
+from code_torchrl.environment import make_env
+from code_torchrl.models import GRUActor, OneStepShield
 from code_torchrl.trained_actor import load_actor
 
 INPUT_NAMES = ["observation", "hidden"]
@@ -36,10 +44,12 @@ OUTPUT_NAMES = ["action", "next_hidden"]
 
 
 class OnboardActor(nn.Module):
-    """One UAV's actor step on plain tensors, sharing the weights of a :class:`GRUActor`."""
+    """One UAV's actor step on plain tensors, sharing the weights of a :class:`GRUActor`; with
+    ``shield``, its action passes through :meth:`OneStepShield.correct` on the same observation."""
 
-    def __init__(self, actor: GRUActor) -> None:
+    def __init__(self, actor: GRUActor, shield: OneStepShield | None = None) -> None:
         super().__init__()
+        self.shield = shield
         net = actor.net
         self.obs_shape = tuple(actor.obs_shape)
         self.features = actor.features  # e.g. EgoFrameFeatures, or None (flattened observation)
@@ -57,7 +67,10 @@ class OnboardActor(nn.Module):
             x = obs.reshape(observation.shape[0], self.obs_dim)
         z = self.encoder(x).unsqueeze(1)  # [N, 1, hidden]
         out, h = self.gru(z, hidden.unsqueeze(0))
-        return self.head(out[:, 0]), h[0]
+        action = self.head(out[:, 0])
+        if self.shield is not None:
+            action = self.shield.correct(obs, action)[0]
+        return action, h[0]
 
     def initial_hidden(self, n: int = 1) -> torch.Tensor:
         return torch.zeros(n, self.hidden_size)
@@ -67,9 +80,9 @@ def example_inputs(actor: GRUActor, n: int = 1) -> tuple[torch.Tensor, torch.Ten
     return torch.zeros(n, *actor.obs_shape), torch.zeros(n, actor.hidden_size)
 
 
-def export_torchscript(actor: GRUActor, path: str | Path) -> Path:
-    """Trace the onboard step to TorchScript (``torch.jit.load(path)`` to run it)."""
-    module = OnboardActor(actor).eval()
+def export_torchscript(actor: GRUActor, path: str | Path, shield: OneStepShield | None = None) -> Path:
+    """Trace the onboard step (through ``shield`` if given) to TorchScript (``torch.jit.load(path)`` to run it)."""
+    module = OnboardActor(actor, shield).eval()
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # TorchScript deprecation notices in recent torch
         scripted = torch.jit.trace(module, example_inputs(actor))
@@ -80,9 +93,9 @@ def export_torchscript(actor: GRUActor, path: str | Path) -> Path:
     return path
 
 
-def export_onnx(actor: GRUActor, path: str | Path, opset: int = 17) -> Path:
-    """Export the onboard step to ONNX with a dynamic batch axis ``N``."""
-    module = OnboardActor(actor).eval()
+def export_onnx(actor: GRUActor, path: str | Path, opset: int = 17, shield: OneStepShield | None = None) -> Path:
+    """Export the onboard step (through ``shield`` if given) to ONNX with a dynamic batch axis ``N``."""
+    module = OnboardActor(actor, shield).eval()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     axes = {name: {0: "N"} for name in INPUT_NAMES + OUTPUT_NAMES}
@@ -123,20 +136,52 @@ def run_onnx(session, observation, hidden) -> tuple[np.ndarray, np.ndarray]:
     return action, new_h
 
 
-def export_checkpoint(checkpoint: str | Path, out_dir: str | Path) -> dict[str, Path]:
-    """Load a checkpoint's actor and write ``actor.pt`` (TorchScript) and ``actor.onnx``."""
-    actor, _ = load_actor(str(checkpoint))
+def checkpoint_shield(config: dict, buffer: float | None = None) -> OneStepShield:
+    """The one-step shield of a run's task (its rules from a one-environment build of the saved config);
+    ``buffer``: metres beyond the safety distances (default: the run's ``train.shield_buffer``)."""
+    cfg = saved_config(config)
+    buffer = cfg.train.shield_buffer if buffer is None else buffer
+    rules = make_env(cfg, 1, 0).base_env.rules
+    return OneStepShield(rules, cfg.env.n_uavs, cfg.env.n_obstacles, buffer=float(buffer)).eval()
+
+
+def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, shield: bool | None = None,
+                      shield_buffer: float | None = None) -> dict[str, Path]:
+    """Load a checkpoint's actor and write ``actor.pt`` (TorchScript), ``actor.onnx`` and ``export.json``.
+
+    ``shield``: put the one-step shield after the actor (default: as the run was trained,
+    ``train.shield``); ``shield_buffer``: its buffer in metres (default: the run's).
+    """
+    actor, config = load_actor(str(checkpoint))
+    trained_shielded = bool(config.get("train", {}).get("shield", False))
+    use_shield = trained_shielded if shield is None else bool(shield)
+    if shield_buffer is not None and not use_shield:
+        raise ValueError(f"shield_buffer={shield_buffer} given without the shield; add --shield "
+                         f"(this run was trained {'with' if trained_shielded else 'without'} it)")
+    guard = checkpoint_shield(config, shield_buffer) if use_shield else None
     out = Path(out_dir)
-    return {"torchscript": export_torchscript(actor, out / "actor.pt"), "onnx": export_onnx(actor, out / "actor.onnx")}
+    written = {"torchscript": export_torchscript(actor, out / "actor.pt", shield=guard),
+               "onnx": export_onnx(actor, out / "actor.onnx", shield=guard)}
+    manifest = {"checkpoint": str(checkpoint), "observation_shape": list(actor.obs_shape),
+                "hidden_size": int(actor.hidden_size), "shield": use_shield,
+                "shield_buffer": guard.buffer if guard is not None else None,
+                "trained_with_shield": trained_shielded}
+    written["manifest"] = out / "export.json"
+    written["manifest"].write_text(json.dumps(manifest, indent=1) + "\n")
+    return written
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Export a trained actor for onboard inference (TorchScript + ONNX).")
     parser.add_argument("checkpoint", help="code-train checkpoint.pt")
-    parser.add_argument("out_dir", help="folder for actor.pt and actor.onnx")
+    parser.add_argument("out_dir", help="folder for actor.pt, actor.onnx and export.json")
+    parser.add_argument("--shield", action=argparse.BooleanOptionalAction, default=None,
+                        help="the one-step safety shield after the actor (default: as the run was trained)")
+    parser.add_argument("--shield-buffer", type=float, default=None,
+                        help="metres beyond the safety distances that the shield keeps (default: the run's)")
     args = parser.parse_args(argv)
     try:
-        written = export_checkpoint(args.checkpoint, args.out_dir)
+        written = export_checkpoint(args.checkpoint, args.out_dir, args.shield, args.shield_buffer)
     except (FileNotFoundError, ValueError) as err:
         print(f"code-export: error: {err}", file=sys.stderr)
         sys.exit(2)

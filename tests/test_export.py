@@ -1,6 +1,7 @@
 """Onboard export: TorchScript and ONNX give the actor's actions on random observation sequences."""
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -8,8 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from code_torchrl.checkpoint import load_checkpoint, save_checkpoint
 from code_torchrl.export import (
     OnboardActor,
+    checkpoint_shield,
     export_checkpoint,
     export_onnx,
     export_torchscript,
@@ -77,3 +80,53 @@ def test_single_uav_onnx_step_and_checkpoint_export(tmp_path):
     action, hidden = run_onnx(session, np.zeros((1, 3, 4, 2), np.float32), np.zeros((1, 32), np.float32))
     assert action.shape == (1, 1) and hidden.shape == (1, 32) and np.abs(action).max() <= 1.0
     assert load_torchscript(written["torchscript"])(torch.zeros(1, 3, 4, 2), torch.zeros(1, 32))[0].shape == (1, 1)
+
+
+def _shielded_checkpoint(path: Path) -> Path:
+    """An untrained 3U2O checkpoint whose run was trained through the shield (``train.shield=true``)."""
+    ckpt = write_untrained_checkpoint(path, "3u2o")
+    state = load_checkpoint(ckpt)
+    state["config"]["train"]["shield"], state["config"]["train"]["shield_buffer"] = True, 2.0
+    save_checkpoint(ckpt, state)
+    return ckpt
+
+
+def test_export_of_a_shield_trained_run_carries_the_shield(tmp_path):
+    ckpt = _shielded_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    written = export_checkpoint(ckpt, tmp_path / "out")
+    manifest = json.loads(written["manifest"].read_text())
+    assert manifest["shield"] and manifest["trained_with_shield"] and manifest["shield_buffer"] == 2.0
+    actor, config = load_actor(str(ckpt))
+    shield = checkpoint_shield(config)
+    obs = _observations(actor.obs_shape[0])[:, :, 0] * 0.3  # objects within a third of the sensing range
+    scripted = load_torchscript(written["torchscript"])
+    session = onnx_session(written["onnx"])
+    eager = OnboardActor(actor).eval()
+    changed = 0
+    h_ts = torch.zeros(B, actor.hidden_size)
+    h_ref = h_ts.clone()
+    h_ort = np.zeros((B, actor.hidden_size), np.float32)
+    for t in range(T):
+        with torch.no_grad():
+            a_ref, h_ref = eager(obs[:, t], h_ref)
+            a_ref, overridden = shield.correct(obs[:, t], a_ref)
+            a_ts, h_ts = scripted(obs[:, t], h_ts)
+        a_ort, h_ort = run_onnx(session, obs[:, t].numpy(), h_ort)
+        changed += int(overridden.sum())
+        torch.testing.assert_close(a_ts, a_ref, atol=TOL, rtol=0)
+        torch.testing.assert_close(torch.from_numpy(a_ort), a_ref, atol=TOL, rtol=0)
+    assert 0 < changed < B * T  # the shield both kept and replaced actions on these observations
+
+
+def test_export_shield_options(tmp_path):
+    ckpt = _shielded_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert not json.loads(export_checkpoint(ckpt, tmp_path / "a", shield=False)["manifest"].read_text())["shield"]
+    plain = write_untrained_checkpoint(tmp_path / "plain" / "checkpoint.pt", "2u1o")
+    manifest = json.loads(export_checkpoint(plain, tmp_path / "b")["manifest"].read_text())
+    assert not manifest["shield"] and not manifest["trained_with_shield"]
+    manifest = json.loads(export_checkpoint(plain, tmp_path / "c", shield=True, shield_buffer=0.5)["manifest"].read_text())
+    assert manifest["shield"] and manifest["shield_buffer"] == 0.5
+    with pytest.raises(ValueError, match="shield_buffer=0.5 given without the shield"):
+        export_checkpoint(plain, tmp_path / "d", shield_buffer=0.5)
+    with pytest.raises(ValueError, match="buffer=-1.0 is invalid"):
+        export_checkpoint(plain, tmp_path / "e", shield=True, shield_buffer=-1.0)

@@ -65,9 +65,9 @@ class OneStepShield(TensorDictModuleBase):
         d = torch.where(sensed.unsqueeze(-2), d - self.safe_distance, torch.inf)
         return d.amin(-1)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        observation = tensordict.get(self.in_keys[0])
-        action = tensordict.get(self.in_keys[1])  # [*, n, 1]
+    def correct(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(the shielded action [*, n, 1], which UAV decisions it changed [*, n] bool) on plain tensors:
+        ``observation`` [*, n, V, 4, 2] (any leading dimensions; ``n`` may be 1: one UAV onboard)."""
         actor = action[..., 0].clamp(-1.0, 1.0)
         turns = torch.cat([actor.unsqueeze(-1), self.turns.expand(*actor.shape, -1)], -1)  # [*, n, 1 + K]
         heading, active = self.rules.heading_of(observation[..., 0, 1, :])
@@ -77,5 +77,9 @@ class OneStepShield(TensorDictModuleBase):
         choice = torch.where(safe.any(-1), nearest, margin.argmax(-1))
         keep = safe[..., 0] | ~active  # an arrived UAV hovers; its action is ignored
         chosen = turns.gather(-1, choice.unsqueeze(-1))
-        self.last_overridden = int((~keep).sum())
-        return tensordict.set(self.out_keys[0], torch.where(keep.unsqueeze(-1), action, chosen))
+        return torch.where(keep.unsqueeze(-1), action, chosen), ~keep
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action, changed = self.correct(tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1]))
+        self.last_overridden = int(changed.sum())
+        return tensordict.set(self.out_keys[0], action)
