@@ -50,6 +50,7 @@ from code_torchrl.environment import make_env
 from code_torchrl.evaluation import run_episodes
 from code_torchrl.planners import PLANNERS, ActorPolicy, Policy, make_planner
 from code_torchrl.runfolder import remove_if_empty
+from code_torchrl.trained_actor import actor_spec
 
 SHIELD_PREFIX = "shield:"  # policies=[shield:PATH]: the checkpoint's actor through models.OneStepShield
 
@@ -169,7 +170,8 @@ def scenario_name(n_uavs: int, n_obstacles: int) -> str:
 
 
 def check_checkpoint(path: str, n_uavs: int, n_obstacles: int) -> dict[str, Any]:
-    """The checkpoint's config; :class:`EvalError` if missing or trained on another scenario."""
+    """The checkpoint's config; :class:`EvalError` if missing, or trained on another scenario with an
+    actor whose weights fix the swarm size (a set encoder's actor, ``algo.actor_encoder=set``, flies any)."""
     p = Path(path)
     if not p.is_file():
         raise EvalError(
@@ -183,11 +185,12 @@ def check_checkpoint(path: str, n_uavs: int, n_obstacles: int) -> dict[str, Any]
     if not isinstance(config, dict) or "env" not in config:
         raise EvalError(f"checkpoint {path!r} has no run config; is it a code-train checkpoint?")
     cn, cm = int(config["env"]["n_uavs"]), int(config["env"]["n_obstacles"])
-    if (cn, cm) != (n_uavs, n_obstacles):
+    if (cn, cm) != (n_uavs, n_obstacles) and actor_spec(state).encoder != "set":
         raise EvalError(
             f"checkpoint {path!r} was trained on {scenario_name(cn, cm)} (n_uavs={cn}, n_obstacles={cm}) but the "
-            f"scenario is {scenario_name(n_uavs, n_obstacles)} (n_uavs={n_uavs}, n_obstacles={n_obstacles}); "
-            f"evaluate it with a matching env or pick a {scenario_name(n_uavs, n_obstacles)} checkpoint"
+            f"scenario is {scenario_name(n_uavs, n_obstacles)} (n_uavs={n_uavs}, n_obstacles={n_obstacles}), and its "
+            f"flat actor's weights fix the swarm size; evaluate it with a matching env, pick a "
+            f"{scenario_name(n_uavs, n_obstacles)} checkpoint, or train with algo.actor_encoder=set"
         )
     return config
 
@@ -204,7 +207,8 @@ def build_policy(spec: str, cfg: Any) -> Policy:
     config = check_checkpoint(path, cfg.env.n_uavs, cfg.env.n_obstacles)
     name = config.get('algo', {}).get('name', 'actor') + ("+shield" if shielded else "")
     return ActorPolicy.from_checkpoint(path, device=cfg.device, label=f"{name}:{path}",
-                                       shield_buffer=cfg.shield_buffer if shielded else None)
+                                       shield_buffer=cfg.shield_buffer if shielded else None,
+                                       swarm=(int(cfg.env.n_uavs), int(cfg.env.n_obstacles)))
 
 
 def checkpoint_of(spec: str) -> tuple[str, bool]:

@@ -6,8 +6,8 @@ A UAV runs the shared actor on its own observation, one step at a time:
 
 with ``N = 1`` onboard (any ``N`` works: a ground station can run several UAVs), ``H = 32``
 and a zero hidden state at the start of an episode. The exported graph is exactly the
-actor's feature map (if any, e.g. ``EgoFrameFeatures``) followed by ``GRUActorNet``
-(encoder → one GRU step → head → tanh), and for a run trained through the one-step safety
+actor's feature map (if any: ``EgoFrameFeatures``, or the ``SetEncoder`` of
+``algo.actor_encoder=set``) followed by ``GRUActorNet.step`` (encoder → one GRU step → head → tanh), and for a run trained through the one-step safety
 shield (``train.shield=true``, as ``+preset=3u2o``) the shield after it: such an actor leans on
 the shield and flies poorly alone (docs/results.md), so the shield goes where the actor goes
 unless ``--no-shield`` says otherwise. It holds no episode logic. ``export.json`` beside the
@@ -44,20 +44,19 @@ OUTPUT_NAMES = ["action", "next_hidden"]
 
 
 class OnboardActor(nn.Module):
-    """One UAV's actor step on plain tensors, sharing the weights of a :class:`GRUActor`; with
-    ``shield``, its action passes through :meth:`OneStepShield.correct` on the same observation."""
+    """One UAV's actor step on plain tensors, sharing the weights of a :class:`GRUActor`: its
+    feature map (if any) and :meth:`GRUActorNet.step`; with ``shield``, its action passes through
+    :meth:`OneStepShield.correct` on the same observation. A set encoder's actor is exported at
+    its declared swarm (``actor.for_swarm(n, m)`` first for another one)."""
 
     def __init__(self, actor: GRUActor, shield: OneStepShield | None = None) -> None:
         super().__init__()
         self.shield = shield
-        net = actor.net
         self.obs_shape = tuple(actor.obs_shape)
-        self.features = actor.features  # e.g. EgoFrameFeatures, or None (flattened observation)
-        self.obs_dim = int(net.obs_dim)
-        self.hidden_size = int(net.gru_size)
-        self.encoder = net.encoder
-        self.gru = net.gru
-        self.head = net.head
+        self.features = actor.features  # e.g. EgoFrameFeatures, SetEncoder, or None (flattened observation)
+        self.obs_dim = int(actor.obs_dim)
+        self.hidden_size = int(actor.hidden_size)
+        self.net = actor.net
 
     def forward(self, observation: torch.Tensor, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         obs = observation.reshape((observation.shape[0],) + self.obs_shape)
@@ -65,12 +64,10 @@ class OnboardActor(nn.Module):
             x = self.features(obs)
         else:
             x = obs.reshape(observation.shape[0], self.obs_dim)
-        z = self.encoder(x).unsqueeze(1)  # [N, 1, hidden]
-        out, h = self.gru(z, hidden.unsqueeze(0))
-        action = self.head(out[:, 0])
+        action, h = self.net.step(x, hidden)
         if self.shield is not None:
             action = self.shield.correct(obs, action)[0]
-        return action, h[0]
+        return action, h
 
     def initial_hidden(self, n: int = 1) -> torch.Tensor:
         return torch.zeros(n, self.hidden_size)
@@ -163,6 +160,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, shield: bool 
     written = {"torchscript": export_torchscript(actor, out / "actor.pt", shield=guard),
                "onnx": export_onnx(actor, out / "actor.onnx", shield=guard)}
     manifest = {"checkpoint": str(checkpoint), "observation_shape": list(actor.obs_shape),
+                "actor_encoder": "set" if actor.any_rows else "flat", "n_uavs": int(actor.n_agents),
                 "hidden_size": int(actor.hidden_size), "shield": use_shield,
                 "shield_buffer": guard.buffer if guard is not None else None,
                 "trained_with_shield": trained_shielded}

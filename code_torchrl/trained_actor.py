@@ -48,10 +48,13 @@ def actor_weights(state: dict[str, Any], which: str = "best") -> dict[str, torch
     return {key[len(_ACTOR_PARAMS):]: value for key, value in loss.items() if key.startswith(_ACTOR_PARAMS)}
 
 
-def load_actor(checkpoint_path: str | os.PathLike, device: str = "cpu", which: str = "best") -> tuple[GRUActor, dict[str, Any]]:
+def load_actor(checkpoint_path: str | os.PathLike, device: str = "cpu", which: str = "best",
+               swarm: tuple[int, int] | None = None) -> tuple[GRUActor, dict[str, Any]]:
     """The trained actor of a checkpoint (in eval mode) and the run's config as a plain dict.
 
-    Building the actor draws its initial weights; the caller's torch RNG is left as it was.
+    ``swarm=(n_uavs, n_obstacles)``: the actor for that swarm (``GRUActor.for_swarm``; a
+    ``ValueError`` for a flat actor of another size). Building the actor draws its initial
+    weights; the caller's torch RNG is left as it was.
     """
     if which not in WHICH:
         raise ValueError(f"which={which!r} is invalid; allowed: {' | '.join(WHICH)}")
@@ -59,6 +62,8 @@ def load_actor(checkpoint_path: str | os.PathLike, device: str = "cpu", which: s
     with torch.random.fork_rng(devices=[]):
         actor = build_actor(actor_spec(state))
     actor.load_state_dict(actor_weights(state, which))
+    if swarm is not None:
+        actor = actor.for_swarm(*swarm)
     return actor.to(device).eval(), state["config"]
 
 

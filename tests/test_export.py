@@ -20,7 +20,7 @@ from code_torchrl.export import (
     onnx_session,
     run_onnx,
 )
-from code_torchrl.models import GRUActor
+from code_torchrl.models import ActorSpec, GRUActor, build_actor
 from code_torchrl.trained_actor import load_actor
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -48,10 +48,11 @@ def actors(tmp_path_factory):
     torch.manual_seed(0)
     root = tmp_path_factory.mktemp("ckpt")
     trained_layout, _ = load_actor(str(write_untrained_checkpoint(root / "checkpoint.pt", "3u2o")))
-    return {"checkpoint-3u2o": trained_layout, "plain-2u1o": GRUActor((3, 4, 2), 2).eval()}
+    return {"checkpoint-3u2o": trained_layout, "plain-2u1o": GRUActor((3, 4, 2), 2).eval(),
+            "set-3u2o": build_actor(ActorSpec((5, 4, 2), 3, encoder="set")).eval()}
 
 
-@pytest.mark.parametrize("which", ["checkpoint-3u2o", "plain-2u1o"])
+@pytest.mark.parametrize("which", ["checkpoint-3u2o", "plain-2u1o", "set-3u2o"])
 def test_exported_actor_matches_original(which, actors, tmp_path):
     actor = actors[which]
     obs = _observations(actor.obs_shape[0])

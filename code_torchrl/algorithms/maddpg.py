@@ -1,12 +1,21 @@
 """MADDPG: the centralised critic ``f_w(s, o, a)`` and the shared GRU actor (``algo=maddpg``)."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
 from code_torchrl.errors import ConfigError, check
 from code_torchrl.losses import MADDPGLoss
-from code_torchrl.models import FEATURES, CentralCritic, CriticEnsemble, StepMarginFeatures, make_features
+from code_torchrl.models import (
+    ACTOR_ENCODERS,
+    FEATURES,
+    ActorSpec,
+    CentralCritic,
+    CriticEnsemble,
+    StepMarginFeatures,
+    make_features,
+)
 
 from .base import ExplorationConfig, OffPolicyConfig, TaskSpec, register_algorithm
 from .learner import Learner
@@ -24,6 +33,9 @@ class MADDPGConfig(OffPolicyConfig):
     """
 
     name: str = "maddpg"
+    # "flat": the actor reads the whole observation as one vector (its weights fix n and m);
+    # "set": the sensed objects as a set, the same weights for any swarm (models.SetEncoder)
+    actor_encoder: str = "flat"
     critic_features: str = "ego"  # algo.actor_features' choice for each agent's part of the joint observation
     critic_branch: int = 32  # width of each input branch of the centralised critic (the paper: 32)
     critic_depth: int = 1  # ReLU layers after the branches of the centralised critic (the paper: 1)
@@ -38,11 +50,17 @@ class MADDPGConfig(OffPolicyConfig):
 
     def check(self) -> None:
         super().check()
+        check(self.actor_encoder in ACTOR_ENCODERS, "algo.actor_encoder", self.actor_encoder, " | ".join(ACTOR_ENCODERS))
+        check(self.actor_encoder != "set" or self.actor_features == "ego", "algo.actor_features", self.actor_features,
+              "ego with algo.actor_encoder=set (the set encoder puts each row in the heading frame itself)")
         check(self.critic_features in FEATURES, "algo.critic_features", self.critic_features, " | ".join(FEATURES))
         check(self.target_noise >= 0, "algo.target_noise", self.target_noise, ">= 0 (0 = no smoothing)")
         check(self.target_noise_clip > 0, "algo.target_noise_clip", self.target_noise_clip, "> 0")
         check(self.critic_depth >= 1, "algo.critic_depth", self.critic_depth, "an int >= 1")
         check(0.0 <= self.lambda_return <= 1.0, "algo.lambda_return", self.lambda_return, "[0, 1]")
+
+    def actor_spec(self, task: TaskSpec) -> ActorSpec:
+        return dataclasses.replace(super().actor_spec(task), encoder=self.actor_encoder)
 
     def critic(self, task: TaskSpec) -> CentralCritic | CriticEnsemble:
         """The joint critic ``f_w(s, o, a)``, or two of them (``twin_critic``)."""

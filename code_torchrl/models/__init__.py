@@ -7,12 +7,14 @@
   built on it, twin critics (:class:`CriticEnsemble`);
 * :mod:`.shield` - the one-step safety shield that may follow the actor;
 * :mod:`.features` - ego-frame observation features shared by actors and critics, and the
-  step margins a centralised critic may see.
+  step margins a centralised critic may see;
+* :mod:`.set_encoder` - the actor input that reads the sensed objects as a set, whatever
+  the swarm's size (``algo.actor_encoder=set``).
 
 Nothing here depends on the objectives in ``code_torchrl.losses``.
 """
 
-from .actors import ActorSpec, CategoricalGRUActor, GRUActor, GRUActorNet, build_actor, heading_bins
+from .actors import ACTOR_ENCODERS, ActorSpec, CategoricalGRUActor, GRUActor, GRUActorNet, build_actor, heading_bins
 from .critics import (
     AgentCritic,
     BranchCritic,
@@ -24,10 +26,12 @@ from .critics import (
     upgrade_central_critic_keys,
 )
 from .exploration import AnnealedEpsilon, CategoricalExploration, EpsilonMixExploration, epsilon_mixed_probs, make_policy
+from .set_encoder import SetEncoder
 from .shield import OneStepShield
 from .features import FEATURES, ClosestApproachFeatures, EgoFrameFeatures, StepMarginFeatures, make_features
 
 __all__ = [
+    "ACTOR_ENCODERS",
     "ActorSpec",
     "AgentCritic",
     "AnnealedEpsilon",
@@ -44,6 +48,7 @@ __all__ = [
     "GRUActor",
     "GRUActorNet",
     "OneStepShield",
+    "SetEncoder",
     "ShapleyCritic",
     "StepMarginFeatures",
     "agent_one_hot",

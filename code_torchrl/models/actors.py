@@ -7,6 +7,7 @@ Paper, "Network Design": ``Linear(obs_dim, 32) + ReLU -> GRU(32) -> Linear(32, 3
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -21,8 +22,14 @@ from torchrl.envs import TensorDictPrimer
 from torchrl.modules.tensordict_module.rnn import recurrent_mode
 
 from .features import FEATURES, make_features
+from .set_encoder import SetEncoder
 
-__all__ = ["GRUActorNet", "GRUActor", "CategoricalGRUActor", "heading_bins", "ActorSpec", "build_actor"]
+__all__ = ["ACTOR_ENCODERS", "GRUActorNet", "GRUActor", "CategoricalGRUActor", "heading_bins", "ActorSpec",
+           "build_actor"]
+
+#: ``algo.actor_encoder``: "flat" reads the flattened observation (its weights fix n and m), "set"
+#: reads the sensed objects as a set (:class:`~code_torchrl.models.set_encoder.SetEncoder`)
+ACTOR_ENCODERS = ("flat", "set")
 
 
 def _as_tuple(key: NestedKey) -> tuple[str, ...]:
@@ -78,6 +85,12 @@ class GRUActorNet(nn.Module):
             hidden = torch.cat(outs, 1)
         return self.head(hidden), hidden
 
+    def step(self, x: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step on plain tensors, ``(x [N, obs_dim], h [N, H]) -> (out [N, out_dim], h' [N, H])``
+        (what the onboard export traces)."""
+        out, h = self.gru(self.encoder(x).unsqueeze(1), h.unsqueeze(0))
+        return self.head(out[:, 0]), h[0]
+
 
 class GRUActor(TensorDictModuleBase):
     """Shared-parameter recurrent actor for ``n`` agents, usable as a TorchRL policy.
@@ -100,7 +113,9 @@ class GRUActor(TensorDictModuleBase):
         hidden_size, gru_size: widths of the dense layers and of the GRU (paper: 32).
         action_dim: components of each agent's action, each squashed by the tanh.
         features: optional module applied to each agent's observation first (it must
-            expose ``out_dim``), e.g. :class:`~code_torchrl.models.EgoFrameFeatures`.
+            expose ``out_dim``), e.g. :class:`~code_torchrl.models.EgoFrameFeatures`. One
+            with ``any_rows = True`` (:class:`~code_torchrl.models.SetEncoder`) takes any number
+            of rows ``V``; :meth:`for_swarm` then gives the actor for another swarm.
     """
 
     def __init__(
@@ -151,12 +166,37 @@ class GRUActor(TensorDictModuleBase):
         return self._default_recurrent_mode if mode is None else bool(mode)
 
     # ------------------------------------------------------------------ tensors
+    @property
+    def any_rows(self) -> bool:
+        """Whether the observation may have any number of rows (a set encoder's actor)."""
+        return bool(getattr(self.features, "any_rows", False))
+
+    def for_swarm(self, n_agents: int, n_obstacles: int) -> GRUActor:
+        """This actor, with the same parameter objects, for a swarm of ``n_agents`` UAVs and
+        ``n_obstacles`` obstacles: its primer, its declared observation shape and the type bit
+        of its set encoder follow the new swarm. Only a set encoder's actor flies another size."""
+        n_agents, rows = int(n_agents), int(n_agents) + int(n_obstacles)
+        if n_agents < 1 or int(n_obstacles) < 0:
+            raise ValueError(f"n_agents={n_agents!r}, n_obstacles={n_obstacles!r} are invalid; expected ints >= 1 and >= 0")
+        if (n_agents, rows) == (self.n_agents, self.obs_shape[0]):
+            return self
+        if not self.any_rows:
+            raise ValueError(
+                f"this actor reads the flattened observation of {self.n_agents} UAVs and {self.obs_shape[0]} rows: "
+                f"its weights fix the swarm size, so it cannot fly {n_agents} UAVs and {rows} rows; "
+                "train it with algo.actor_encoder=set for other sizes")
+        other = copy.copy(self)
+        other._modules = dict(self._modules)  # its own table of submodules, holding the same modules
+        other.features = self.features.for_uavs(n_agents)
+        other.n_agents, other.obs_shape = n_agents, (rows, *self.obs_shape[1:])
+        return other
+
     def _agent_inputs(self, obs: torch.Tensor) -> tuple[torch.Size, int, torch.Tensor]:
         k = len(self.obs_shape)
-        if tuple(obs.shape[obs.ndim - k :]) != self.obs_shape or obs.ndim < k + 1:
-            raise ValueError(
-                f"observation of shape {tuple(obs.shape)} does not end with [n, *{self.obs_shape}]"
-            )
+        tail = self.obs_shape[1:] if self.any_rows else self.obs_shape
+        if tuple(obs.shape[obs.ndim - len(tail) :]) != tail or obs.ndim < k + 1:
+            wanted = f"[n, V, *{tail}]" if self.any_rows else f"[n, *{self.obs_shape}]"
+            raise ValueError(f"observation of shape {tuple(obs.shape)} does not end with {wanted}")
         lead = obs.shape[: obs.ndim - k - 1]
         n = obs.shape[obs.ndim - k - 1]
         if self.features is not None:
@@ -292,7 +332,9 @@ class ActorSpec:
     """Everything that rebuilds a trained actor without its learner (saved in checkpoints).
 
     ``features``: a name of :data:`~code_torchrl.models.FEATURES`; ``n_bins > 0`` gives the
-    categorical actor.
+    categorical actor; ``encoder``: one of :data:`ACTOR_ENCODERS` (checkpoints saved before it
+    existed hold flat actors, the default). The set encoder puts each row in the heading frame
+    itself, so it goes with ``features="ego"`` only.
     """
 
     obs_shape: tuple[int, ...]
@@ -300,16 +342,26 @@ class ActorSpec:
     hidden: int = 32
     features: str = "ego"
     n_bins: int = 0
+    encoder: str = "flat"
 
     def __post_init__(self) -> None:
         if self.features not in FEATURES:
             raise ValueError(f"features={self.features!r} is invalid; allowed: {' | '.join(FEATURES)}")
+        if self.encoder not in ACTOR_ENCODERS:
+            raise ValueError(f"encoder={self.encoder!r} is invalid; allowed: {' | '.join(ACTOR_ENCODERS)}")
+        if self.encoder == "set" and self.features != "ego":
+            raise ValueError(f"features={self.features!r} is invalid with encoder='set'; allowed: ego")
         object.__setattr__(self, "obs_shape", tuple(int(s) for s in self.obs_shape))
 
 
 def build_actor(spec: ActorSpec) -> GRUActor:
     """The (untrained) actor ``spec`` describes."""
-    features = make_features(spec.features, spec.obs_shape)
+    if spec.encoder == "set":
+        if len(spec.obs_shape) != 3 or spec.obs_shape[1:] != (4, 2):
+            raise ValueError(f"obs_shape={spec.obs_shape!r} is invalid for the set encoder; expected (V, 4, 2)")
+        features: nn.Module | None = SetEncoder(spec.n_agents, spec.hidden)
+    else:
+        features = make_features(spec.features, spec.obs_shape)
     if spec.n_bins:
         return CategoricalGRUActor(spec.obs_shape, spec.n_agents, spec.n_bins, hidden_size=spec.hidden,
                                    gru_size=spec.hidden, features=features)

@@ -8,7 +8,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["EgoFrameFeatures", "ClosestApproachFeatures", "FEATURES", "StepMarginFeatures", "make_features"]
+__all__ = ["EgoFrameFeatures", "ClosestApproachFeatures", "FEATURES", "StepMarginFeatures", "ego_frame", "make_features",
+           "way_to_target"]
 
 
 class EgoFrameFeatures(nn.Module):
@@ -30,18 +31,29 @@ class EgoFrameFeatures(nn.Module):
         self.out_dim = math.prod(obs_shape) + 3
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        heading = obs[..., 0, 1, :]  # ego velocity / speed = (cos, sin) while flying
-        moving = heading.norm(dim=-1, keepdim=True) > 0.5
-        c = torch.where(moving, heading[..., :1], 1.0)[..., None, None, :]  # [*, 1, 1, 1]
-        s = torch.where(moving, heading[..., 1:], 0.0)[..., None, None, :]
-        x, y = obs[..., :1], obs[..., 1:]
-        rotated = torch.cat([c * x + s * y, c * y - s * x], -1)
-        keep_world = torch.zeros(obs.shape[-3:-1] + (1,), dtype=torch.bool, device=obs.device)
-        keep_world[0, 0] = True  # the ego's absolute position (arena edges are world-fixed)
-        rotated = torch.where(keep_world, obs, rotated)
-        to_target = rotated[..., 0, 2, :]
-        dist = to_target.norm(dim=-1, keepdim=True)
-        return torch.cat([rotated.flatten(-3), to_target / dist.clamp_min(1e-6), dist], -1)
+        rotated = ego_frame(obs)
+        return torch.cat([rotated.flatten(-3), way_to_target(rotated)], -1)
+
+
+def ego_frame(obs: torch.Tensor) -> torch.Tensor:
+    """``obs [*, V, 4, 2]`` with every vector but the ego's absolute position rotated by minus the
+    ego heading (:class:`EgoFrameFeatures`; any ``V``). An arrived UAV keeps the world frame."""
+    heading = obs[..., 0, 1, :]  # ego velocity / speed = (cos, sin) while flying
+    moving = heading.norm(dim=-1, keepdim=True) > 0.5
+    c = torch.where(moving, heading[..., :1], 1.0)[..., None, None, :]  # [*, 1, 1, 1]
+    s = torch.where(moving, heading[..., 1:], 0.0)[..., None, None, :]
+    x, y = obs[..., :1], obs[..., 1:]
+    rotated = torch.cat([c * x + s * y, c * y - s * x], -1)
+    keep_world = torch.zeros(obs.shape[-3:-1] + (1,), dtype=torch.bool, device=obs.device)
+    keep_world[0, 0] = True  # the ego's absolute position (arena edges are world-fixed)
+    return torch.where(keep_world, obs, rotated)
+
+
+def way_to_target(rotated: torch.Tensor) -> torch.Tensor:
+    """The unit direction to the ego's target and its distance, ``[*, 3]``, from :func:`ego_frame`'s output."""
+    to_target = rotated[..., 0, 2, :]
+    dist = to_target.norm(dim=-1, keepdim=True)
+    return torch.cat([to_target / dist.clamp_min(1e-6), dist], -1)
 
 
 class ClosestApproachFeatures(EgoFrameFeatures):

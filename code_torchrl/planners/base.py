@@ -151,8 +151,9 @@ class ActorPolicy(Policy):
 
     @classmethod
     def from_checkpoint(cls, path: str, device: str = "cpu", label: str | None = None,
-                        shield_buffer: float | None = None) -> "ActorPolicy":
-        actor, config = load_actor(str(path), device=device)
+                        shield_buffer: float | None = None, swarm: tuple[int, int] | None = None) -> "ActorPolicy":
+        """A checkpoint's actor; ``swarm=(n_uavs, n_obstacles)`` for another swarm (set encoder actors)."""
+        actor, config = load_actor(str(path), device=device, swarm=swarm)
         return cls(actor, config, label=label, shield_buffer=shield_buffer)
 
     def bind(self, env: Any) -> "Policy":
