@@ -79,10 +79,11 @@ def test_closest_approach_is_in_the_past_for_a_receding_object():
 def test_feature_choices_of_the_config_are_the_models():
     from hydra import compose, initialize_config_module
 
-    from code_torchrl.config import validate
+    from code_torchrl.config import register_configs, validate
     from code_torchrl.errors import ConfigError
     from code_torchrl.models import FEATURES, make_features
 
+    register_configs()  # the schema conf/config.yaml composes onto (the test passed only after one that did this)
     with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
         for key in ("actor_features", "critic_features"):
             cfg = compose("config", overrides=["run_dir=.", f"algo.{key}=polar"])
