@@ -186,7 +186,8 @@ class GRUActor(TensorDictModuleBase):
                 f"its weights fix the swarm size, so it cannot fly {n_agents} UAVs and {rows} rows; "
                 "train it with algo.actor_encoder=set for other sizes")
         other = copy.copy(self)
-        other._modules = dict(self._modules)  # its own table of submodules, holding the same modules
+        # its own tables of submodules, parameters and buffers, holding the same objects
+        other._modules, other._parameters, other._buffers = dict(self._modules), dict(self._parameters), dict(self._buffers)
         other.features = self.features.for_uavs(n_agents)
         other.n_agents, other.obs_shape = n_agents, (rows, *self.obs_shape[1:])
         return other
