@@ -4,12 +4,14 @@
 (CoDe and Naive Default: MADDPG plus a per-agent baseline); the paper's other comparisons
 :class:`VDNLoss`, :class:`IQLLoss` (both :class:`AgentQLoss`), :class:`ShapleyLoss`
 (SQDDPG) and :class:`ComaLoss`. :mod:`.episode` holds the batch layout and the base
-class, :mod:`.ops` the tensor helpers.
+class, :mod:`.ops` the tensor helpers, :mod:`.diagnostics` :func:`masked_shift` (how far
+masking an agent moves a centralised critic's answers).
 """
 
 from .agent_q import AgentQLoss
-from .code import CoDeLoss
+from .code import BASELINES, CoDeLoss, critic_baseline
 from .coma import ComaLoss
+from .diagnostics import MaskedShift, masked_shift
 from .episode import EpisodeBatch, EpisodeLoss
 from .iql import IQLLoss
 from .maddpg import MADDPGLoss
@@ -18,6 +20,7 @@ from .ops import (
     coalition_counterfactuals,
     default_action_variants,
     joint_observation,
+    mask_agent_actions,
     masked_mean,
     masked_std,
     pad_valid,
@@ -30,6 +33,7 @@ from .shapley import ShapleyLoss, exact_coalitions, permutation_coalitions, rand
 from .vdn import VDNLoss
 
 __all__ = [
+    "BASELINES",
     "AgentQLoss",
     "CoDeLoss",
     "ComaLoss",
@@ -39,12 +43,16 @@ __all__ = [
     "VDNLoss",
     "EpisodeBatch",
     "EpisodeLoss",
+    "MaskedShift",
     "agent_features",
     "coalition_counterfactuals",
+    "critic_baseline",
     "default_action_variants",
     "exact_coalitions",
     "joint_observation",
+    "mask_agent_actions",
     "masked_mean",
+    "masked_shift",
     "masked_std",
     "pad_valid",
     "permutation_coalitions",

@@ -14,6 +14,7 @@ from .episode import EpisodeBatch, EpisodeLoss
 from .ops import (
     agent_features,
     check_loss_args,
+    mask_agent_actions,
     masked_mean,
     masked_std,
     pad_valid,
@@ -71,6 +72,15 @@ class MADDPGLoss(EpisodeLoss):
             from them (DDPG/TD3); ``False`` is the paper's.
         target_noise, target_noise_clip: TD3's clipped Gaussian noise on that action (0 = none).
         lambda_return: lambda of the critic targets (0: one-step TD, the paper's).
+        mask_dropout: probability that each agent's action is masked out (action 0, mask bit 0)
+            in a row of the critic's regression, drawn independently per agent and row (0 = off,
+            no random numbers drawn). CoDe's baseline asks the critic about joint actions with
+            an agent masked; without dropout it is only ever trained with every bit on, so those
+            answers are extrapolation. The target of a masked row is the unmasked one,
+            ``y = r + gamma Qbar(s', o', pi(o'))`` with every bit on, so ``Q(s, o, a_{-J}, J
+            masked)`` regresses onto the mean of ``y`` over the masked agents' actions as the
+            replay buffer holds them given the rest: the coalition value of SQDDPG's critic.
+            ``q_tot``, ``td_error`` and the actor update read ``Q`` of the whole joint action.
 
     Output keys: ``loss_actor``, ``loss_value`` and detached diagnostics ``q_tot``,
     ``td_error`` and, on the updates that compute one, ``baseline``, ``advantage_mean``,
@@ -100,6 +110,7 @@ class MADDPGLoss(EpisodeLoss):
         target_noise: float = 0.0,
         target_noise_clip: float = 0.5,
         lambda_return: float = 0.0,
+        mask_dropout: float = 0.0,
     ):
         check_loss_args(n_agents=n_agents, gamma=gamma, action_penalty=action_penalty, value_loss=value_loss)
         if not (math.isfinite(target_noise) and target_noise >= 0.0):
@@ -108,6 +119,8 @@ class MADDPGLoss(EpisodeLoss):
             raise ValueError(f"target_noise_clip={target_noise_clip!r} is invalid; allowed: a float > 0")
         if not 0.0 <= lambda_return <= 1.0:
             raise ValueError(f"lambda_return={lambda_return!r} is invalid; allowed: a float in [0, 1]")
+        if not 0.0 <= mask_dropout < 1.0:
+            raise ValueError(f"mask_dropout={mask_dropout!r} is invalid; allowed: a float in [0, 1)")
         super().__init__()
         self.n_agents = n_agents
         self.gamma = float(gamma)
@@ -118,6 +131,7 @@ class MADDPGLoss(EpisodeLoss):
         self.use_target_actor = bool(target_actor)
         self.target_noise, self.target_noise_clip = float(target_noise), float(target_noise_clip)
         self.lambda_return = float(lambda_return)
+        self.mask_dropout = float(mask_dropout)
         # a critic ensemble (models.CriticEnsemble, TD3's twin critics) answers with one
         # column per member: TD targets take their minimum, everything else member 0
         self.n_critics = int(getattr(critic, "n_members", 1))
@@ -181,9 +195,20 @@ class MADDPGLoss(EpisodeLoss):
             if self.target_noise:
                 noise = (torch.randn_like(next_loc) * self.target_noise).clamp(-self.target_noise_clip,
                                                                                self.target_noise_clip)
-                low, high = (b.to(next_loc) if isinstance(b, torch.Tensor) else b for b in (self.action_low, self.action_high))
-                next_loc = torch.clamp(next_loc + noise, low, high)
+                next_loc = self.clip_action(next_loc + noise)
         return next_loc
+
+    def clip_action(self, action: torch.Tensor) -> torch.Tensor:
+        """``action`` clamped to the action box ``[action_low, action_high]``."""
+        low, high = (b.to(action) if isinstance(b, torch.Tensor) else b for b in (self.action_low, self.action_high))
+        return torch.clamp(action, low, high)
+
+    def _dropout_mask(self, action: torch.Tensor, lead: int) -> torch.Tensor | None:
+        """Present bits ``[N, n]`` of the critic's regression rows (``mask_dropout``), ``None`` when off."""
+        if not self.mask_dropout:
+            return None
+        shape = action.shape[: lead + 1]
+        return (torch.rand(shape, device=action.device) >= self.mask_dropout).to(action.dtype)
 
     # ----------------------------------------------------------------- loss
     def update_baseline(self, batch: EpisodeBatch, joint_obs: torch.Tensor) -> torch.Tensor | None:
@@ -232,7 +257,9 @@ class MADDPGLoss(EpisodeLoss):
         return TensorDict({"loss_actor": loss_actor, "loss_value": loss_value, **out}, batch_size=[])
 
     def _value_loss(self, batch: EpisodeBatch, obs_j, next_obs_j, next_loc, padded: EpisodeBatch):
-        q_all = self._critic(self.value_network_params, batch.state, obs_j, batch.action, every_member=True)  # [N, k]
+        present = self._dropout_mask(batch.action, batch.mask.ndim)
+        action = batch.action if present is None else mask_agent_actions(batch.action, present, vector=batch.vector_actions)
+        q_all = self._critic(self.value_network_params, batch.state, obs_j, action, present, every_member=True)  # [N, k]
         with torch.no_grad():
             q_next = self._critic(self.target_value_network_params, batch.next_state, next_obs_j, next_loc,
                                   every_member=True).amin(-1)  # clipped double Q with an ensemble
@@ -246,14 +273,22 @@ class MADDPGLoss(EpisodeLoss):
                 y = td_target(batch.reward, batch.terminated, q_next, self.gamma).unsqueeze(-1)
         err = distance_loss(q_all, y.expand_as(q_all), self.value_loss_type)
         loss = masked_mean(err.sum(-1), batch.mask)  # each member fits the same target
-        q = q_all[..., 0]
+        if present is None:
+            q = q_all[..., 0]
+        else:  # what the actor and the diagnostics read: Q of the whole joint action
+            with torch.no_grad():
+                q = self._critic(self.value_network_params, batch.state, obs_j, batch.action)
         td_abs = masked_mean((q - y[..., 0]).detach().abs(), batch.mask)
         return loss, q, td_abs
 
     def _actor_loss(self, batch: EpisodeBatch, obs_j, loc, q_tot, b) -> tuple[torch.Tensor, torch.Tensor]:
         """``(loss_actor, A [N, n])`` of the deterministic update: ``a_i <- pi(tau_i)``, ``A_i = Q - b_i``."""
-        variants = replace_agent_actions(batch.action, loc, vector=batch.vector_actions)  # [N, n, n(, d)]
-        st = None if batch.state is None else batch.state.unsqueeze(-2)
-        q_i = self._critic(self._cached_detached_value_params, st, obs_j.unsqueeze(-2), variants)
-        adv = q_i - b
+        adv = self.q_with_own_actions(batch, obs_j, loc) - b
         return -masked_mean(adv, batch.mask), adv
+
+    def q_with_own_actions(self, batch: EpisodeBatch, obs_j: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
+        """``Q_i [N, n]``: the replayed joint action with agent ``i``'s action replaced by ``own_i``
+        (every mask bit on), from the online critic; gradients reach ``own`` only."""
+        variants = replace_agent_actions(batch.action, own, vector=batch.vector_actions)  # [N, n, n(, d)]
+        st = None if batch.state is None else batch.state.unsqueeze(-2)
+        return self._critic(self._cached_detached_value_params, st, obs_j.unsqueeze(-2), variants)

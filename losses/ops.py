@@ -28,6 +28,7 @@ __all__ = [
     "agent_features",
     "joint_observation",
     "replace_agent_actions",
+    "mask_agent_actions",
     "default_action_variants",
     "other_agents_index",
     "coalition_counterfactuals",
@@ -205,6 +206,17 @@ def replace_agent_actions(actions: torch.Tensor, new_actions: torch.Tensor, *, v
     n = actions.shape[-2]
     eye = torch.eye(n, dtype=torch.bool, device=actions.device).unsqueeze(-1)  # [i, j, 1]
     return torch.where(eye, new_actions.unsqueeze(-3), actions.unsqueeze(-3))
+
+
+def mask_agent_actions(actions: torch.Tensor, present: torch.Tensor, *, vector: bool = False) -> torch.Tensor:
+    """The joint action with every agent whose ``present`` bit is 0 masked out (its action 0).
+
+    ``actions [*, n]`` (``[*, n, d]`` with ``vector=True``), ``present [*, n]`` (float or
+    bool, broadcast against ``actions``); pass ``present`` beside the result as the critic's
+    mask, since a zero action alone is the real action "straight ahead".
+    """
+    present = present.to(actions.dtype)
+    return actions * (present.unsqueeze(-1) if vector else present)
 
 
 def default_action_variants(

@@ -13,7 +13,7 @@ from .maddpg import MADDPGConfig
 __all__ = ["CoDeConfig", "NaiveDefaultConfig"]
 
 BASELINES = ("counterfactual", "default_action")
-ACTOR_UPDATES = ("dpg", "stochastic")
+ACTOR_UPDATES = ("dpg", "stochastic", "on_policy")
 
 
 @register_algorithm
@@ -23,12 +23,14 @@ class CoDeConfig(MADDPGConfig):
 
     name: str = "code"
     baseline: str = "counterfactual"
-    actor_update: str = "dpg"  # "stochastic": Lemma 1's Gaussian policy gradient (docs/results.md compares them)
+    # "stochastic": Gaussian policy gradient on the replayed actions (docs/results.md compares it with dpg);
+    # "on_policy": Lemma 1 as stated, on actions drawn from the current Gaussian policy at update time
+    actor_update: str = "dpg"
     num_samples: int = 10
     sigma: float = 0.2
-    normalize_advantage: bool = True  # stochastic actor update only (with dpg it would only rescale)
+    normalize_advantage: bool = True  # stochastic and on_policy updates only (with dpg it would only rescale)
     # under dpg the baseline does not enter the gradient: it is computed (and logged) on every
-    # k-th update only; the stochastic update computes it on every update
+    # k-th update only; the stochastic and on_policy updates compute it on every update
     baseline_every: int = 10
     greedy_pull: float = 0.0  # dpg: pull the actor toward its best sampled action (CoDeLoss)
 

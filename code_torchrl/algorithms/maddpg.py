@@ -35,6 +35,9 @@ class MADDPGConfig(OffPolicyConfig):
     target_noise: float = 0.2
     target_noise_clip: float = 0.5
     lambda_return: float = 0.0  # critic targets: 0 = one-step TD (the paper), else lambda-returns
+    # probability that each agent's action is masked out of a critic training row (MADDPGLoss):
+    # trains the masked queries of CoDe's counterfactual baseline; 0 = off
+    mask_dropout: float = 0.0
 
     def check(self) -> None:
         super().check()
@@ -43,6 +46,7 @@ class MADDPGConfig(OffPolicyConfig):
         check(self.target_noise_clip > 0, "algo.target_noise_clip", self.target_noise_clip, "> 0")
         check(self.critic_depth >= 1, "algo.critic_depth", self.critic_depth, "an int >= 1")
         check(0.0 <= self.lambda_return <= 1.0, "algo.lambda_return", self.lambda_return, "[0, 1]")
+        check(0.0 <= self.mask_dropout < 1.0, "algo.mask_dropout", self.mask_dropout, "a float in [0, 1)")
 
     def critic(self, task: TaskSpec) -> CentralCritic | CriticEnsemble:
         """The joint critic ``f_w(s, o, a)``, or two of them (``twin_critic``)."""
@@ -63,7 +67,7 @@ class MADDPGConfig(OffPolicyConfig):
         """Keyword arguments of :class:`~code_torchrl.losses.MADDPGLoss` (and CoDe's) from this config."""
         return dict(gamma=self.gamma, action_penalty=self.action_penalty, target_actor=self.target_actor,
                     target_noise=self.target_noise, target_noise_clip=self.target_noise_clip,
-                    lambda_return=self.lambda_return)
+                    lambda_return=self.lambda_return, mask_dropout=self.mask_dropout)
 
     def build(self, task: TaskSpec, exploration: ExplorationConfig) -> Learner:
         actor, explore = self.actor_and_exploration(task, exploration)
