@@ -17,7 +17,7 @@ from code_torchrl.environment import make_env
 
 def write_untrained_checkpoint(path: Path, env: str = "3u2o", seed: int = 0, overrides: Sequence[str] = ()) -> Path:
     """A checkpoint in code-train's format (config, learner state, actor spec) of an untrained learner;
-    ``overrides``: more Hydra overrides of its run config (``algo.actor_encoder=set``)."""
+    ``overrides``: more Hydra overrides of its run config (e.g. ``["algo=vdn"]``, ``["algo.actor_encoder=set"]``)."""
     register_configs()  # the schema that conf/config.yaml composes onto
     with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
         cfg = compose("config", overrides=[f"env={env}", f"run_dir={path.parent}", f"seed={seed}", *overrides])
