@@ -21,6 +21,8 @@ import argparse
 import sys
 
 import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from code_torchrl.environment import make_env
@@ -40,31 +42,47 @@ def _discounted_returns(reward: torch.Tensor, valid: torch.Tensor, gamma: float)
     return out
 
 
-def calibration(checkpoint: str, episodes: int, seed: int, lookback: int) -> dict[str, list[dict[str, float]]]:
-    """Per outcome, for ``k = 0 .. lookback - 1`` steps before the end: count, mean Q, mean return."""
-    learner, cfg, _ = load_learner(checkpoint)
-    loss = learner.loss
-    if not hasattr(loss, "value_network_params") or cfg.algo.name not in ("code", "naive_default", "maddpg"):
-        raise ValueError(f"algo {cfg.algo.name!r} has no centralised critic Q(s, o, a); allowed: code | naive_default | maddpg")
+CENTRAL_CRITIC_ALGOS = ("code", "naive_default", "maddpg")
+
+
+def require_central_critic(learner, cfg) -> None:
+    """A one-line ``ValueError`` unless the learner has a centralised critic ``Q(s, o, a)`` of the joint action."""
+    if not hasattr(learner.loss, "value_network_params") or cfg.algo.name not in CENTRAL_CRITIC_ALGOS:
+        raise ValueError(f"algo {cfg.algo.name!r} has no centralised critic Q(s, o, a); "
+                         f"allowed: {' | '.join(CENTRAL_CRITIC_ALGOS)}")
+
+
+def fly(learner, cfg, episodes: int, seed: int) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor, EnvBase]:
+    """The deterministic actor on ``episodes`` seeded episodes: the rollout ``[B, T]``, each row's
+    first ``done`` step ``end [B]``, its steps up to it ``valid [B, T]`` (no gradient) and the env."""
     env = make_env(cfg, episodes, seed, learner.actor)
     env.set_seed(seed)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = env.rollout(cfg.env.max_steps, make_policy(learner.actor), break_when_any_done=False, auto_reset=True)
-        done = rollout["next", "done"].squeeze(-1)  # [B, T]
-        if not bool(done.any(-1).all()):
-            raise RuntimeError("an episode ran past the rollout; raise max_steps")
-        end = done.float().argmax(-1)  # index of each row's first done
-        steps = torch.arange(done.shape[1])
-        valid = steps[None] <= end[:, None]
+    done = rollout["next", "done"].squeeze(-1)  # [B, T]
+    if not bool(done.any(-1).all()):
+        raise RuntimeError("an episode ran past the rollout; raise max_steps")
+    end = done.float().argmax(-1)  # index of each row's first done
+    valid = torch.arange(done.shape[1])[None] <= end[:, None]
+    return rollout, end, valid, env
+
+
+def calibration(checkpoint: str, episodes: int, seed: int, lookback: int) -> dict[str, list[dict[str, float]]]:
+    """Per outcome, for ``k = 0 .. lookback - 1`` steps before the end: count, mean Q, mean return."""
+    learner, cfg, _ = load_learner(checkpoint)
+    loss = learner.loss
+    require_central_critic(learner, cfg)
+    rollout, end, valid, env = fly(learner, cfg, episodes, seed)
+    with torch.no_grad():
         reward = rollout["next", "agents", "reward"][..., 0, 0]  # the team reward, [B, T]
         returns = _discounted_returns(reward, valid, float(cfg.algo.gamma))
         n = learner.actor.n_agents
-        obs_j = rollout["agents", "observation"].reshape(*done.shape, -1)
-        action = rollout["agents", "action"].reshape(*done.shape, n)
+        obs_j = rollout["agents", "observation"].reshape(*valid.shape, -1)
+        action = rollout["agents", "action"].reshape(*valid.shape, n)
         st = rollout["state"] if loss.uses_state else None
         with loss.value_network_params.to_module(loss.value_network):
             q = loss.value_network(st, obs_j, action)[..., 0]  # member 0 of an ensemble
-        rows = torch.arange(done.shape[0])
+        rows = torch.arange(valid.shape[0])
         final = rollout["next", "metrics"][rows, end]
         outcome = {"collision": final["collision"], "success": final["success"]}
         outcome["other"] = ~(outcome["collision"] | outcome["success"])

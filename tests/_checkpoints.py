@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -14,11 +15,12 @@ from code_torchrl.config import register_configs
 from code_torchrl.environment import make_env
 
 
-def write_untrained_checkpoint(path: Path, env: str = "3u2o", seed: int = 0) -> Path:
-    """A checkpoint in code-train's format (config, learner state, actor spec) of an untrained learner."""
+def write_untrained_checkpoint(path: Path, env: str = "3u2o", seed: int = 0, overrides: Sequence[str] = ()) -> Path:
+    """A checkpoint in code-train's format (config, learner state, actor spec) of an untrained learner
+    (``overrides``: further Hydra overrides, e.g. ``["algo=coma"]``)."""
     register_configs()  # the schema that conf/config.yaml composes onto
     with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
-        cfg = compose("config", overrides=[f"env={env}", f"run_dir={path.parent}", f"seed={seed}"])
+        cfg = compose("config", overrides=[f"env={env}", f"run_dir={path.parent}", f"seed={seed}", *overrides])
     torch.manual_seed(seed)
     algo, task = algo_config(cfg.algo), TaskSpec.of(make_env(cfg, 1, 0))
     learner = algo.build(task, ExplorationConfig(**cfg.exploration))
