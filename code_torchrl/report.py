@@ -227,10 +227,18 @@ def iqm_ci(values: list[float], reps: int = 2000, seed: int = 0) -> tuple[float,
     from rliable import library, metrics  # the optional stats extra, present (has_rliable)
 
     scores = {"cell": np.asarray(values, dtype=float).reshape(-1, 1)}  # runs x tasks, one task per cell
-    with warnings.catch_warnings():  # arch deprecates the RandomState that rliable passes on
-        warnings.simplefilter("ignore", FutureWarning)
-        point, interval = library.get_interval_estimates(
-            scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=np.random.RandomState(seed))
+    # rliable's stratified bootstrap draws from numpy's global generator whatever random_state
+    # says, so the global state is seeded here and given back afterwards
+    outer = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():  # arch deprecates the RandomState that rliable passes on
+            warnings.simplefilter("ignore", FutureWarning)
+            point, interval = library.get_interval_estimates(
+                scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
+                random_state=np.random.RandomState(seed))
+    finally:
+        np.random.set_state(outer)
     return float(point["cell"][0]), float(interval["cell"][0, 0]), float(interval["cell"][1, 0])
 
 

@@ -136,6 +136,7 @@ def test_table1_and_success_tables_give_iqm_with_bootstrap_ci(sweep, tmp_path):
     values = [1.0, 2.0, 3.0, 10.0]
     iqm, low, high = iqm_ci(values)
     assert iqm == pytest.approx(2.5) and low <= iqm <= high and iqm_ci(values) == (iqm, low, high)  # fixed seed
+    np.random.seed(0)  # rliable draws from numpy's global generator (iqm_ci seeds it with its seed)
     with pytest.warns(FutureWarning):  # arch deprecates rliable's RandomState; iqm_ci silences it
         _, ci = library.get_interval_estimates({"x": np.array(values).reshape(-1, 1)},
                                                lambda x: np.array([metrics.aggregate_iqm(x)]),
@@ -146,3 +147,19 @@ def test_table1_and_success_tables_give_iqm_with_bootstrap_ci(sweep, tmp_path):
     assert "<br>IQM " in (tmp_path / "test_metrics.md").read_text()
     row = next(csv.DictReader(open(tmp_path / "table1.csv")))
     assert float(row["iqm_ci95_low"]) <= float(row["iqm"]) <= float(row["iqm_ci95_high"])
+
+
+def test_iqm_ci_is_reproducible_whatever_numpy_global_state():
+    pytest.importorskip("rliable.library", reason="IQM and its CI need the stats extra (rliable)")
+    import numpy as np
+
+    from code_torchrl.report import iqm_ci
+
+    values = [0.81, 0.97, 0.64, 0.86, 0.74]
+    results = []
+    for outer in (1, 2, 3, 5, 8):
+        np.random.seed(outer)
+        before = np.random.get_state()[1].copy()
+        results.append(iqm_ci(values))
+        assert (np.random.get_state()[1] == before).all()  # the caller's generator is given back untouched
+    assert len(set(results)) == 1, results
