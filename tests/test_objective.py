@@ -36,6 +36,8 @@ def test_presets_set_scenario_and_budget():
     assert cfg.algo.updates_per_episode == 2 and _compose().algo.updates_per_episode == 1
     assert cfg.train.shield and not _compose().train.shield and not _compose("+preset=2u1o").train.shield
     assert _compose("+preset=2u1o").train.episodes == 3000
+    assert cfg.env.r_energy == 2.0 and _compose().env.r_energy == 0.5 and _compose("+preset=2u1o").env.r_energy == 0.5
+    assert _compose("+preset=3u2o", "env.r_energy=0.5").env.r_energy == 0.5  # the earlier result commands
 
 
 def test_the_env_of_a_run_follows_the_objective():

@@ -2,10 +2,13 @@
 # 3U2O with the budget of its reported results (docs/results.md, "The mission objective"):
 #   make train ARGS="+preset=3u2o"          # or: code-train +preset=3u2o seed=1
 # Two gradient updates per collected episode: 3U2O's learner is short of updates at one.
-# The policies fly through the one-step safety shield (models.OneStepShield), in training too.
+# The policies fly through the one-step safety shield (models.OneStepShield), in training too;
+# through it, a higher energy weight buys straighter flight without costing arrivals.
 defaults:
   - override /env: 3u2o
 
+env:
+  r_energy: 2.0
 train:
   episodes: 6000
   shield: true
