@@ -115,6 +115,16 @@ class Config:
 PRE_OPTION_VALUES: dict[str, dict[str, Any]] = {
     "algo": {"target_actor": False, "twin_critic": False, "target_noise": 0.0, "baseline_every": 1},
 }
+#: The same for one algorithm's runs saved before ``algo.features`` existed (``algo.name`` -> its
+#: ``algo`` keys): these critics read the raw array, COMA took one update per batch of 8 episodes.
+#: Such a run's own value of these keys is ignored: the flat schema of early runs saved them for
+#: every algorithm, including those that did not read them.
+PRE_OPTION_VALUES_OF: dict[str, dict[str, Any]] = {
+    "vdn": {"critic_features": "raw"},
+    "iql": {"critic_features": "raw"},
+    "shapley": {"critic_features": "raw"},
+    "coma": {"critic_features": "raw", "updates_per_episode": 0.125},
+}
 
 
 def _saved_algorithm(saved: Mapping[str, Any]) -> type[AlgoConfig]:
@@ -134,15 +144,25 @@ def _only_options_of(cls: type[AlgoConfig], values: Mapping[str, Any]) -> dict[s
     return out
 
 
+def _saved_options(cls: type[AlgoConfig], saved: Mapping[str, Any]) -> dict[str, Any]:
+    """:func:`_only_options_of` a saved config, less the keys :data:`PRE_OPTION_VALUES_OF` fixes for it."""
+    out = _only_options_of(cls, saved)
+    if "algo" in out and "features" not in out["algo"]:
+        fixed = PRE_OPTION_VALUES_OF.get(cls.name, {})
+        out["algo"] = {key: value for key, value in out["algo"].items() if key not in fixed}
+    return out
+
+
 def _pre_option_defaults(cls: type[AlgoConfig]) -> Any:
     """The schema of ``cls``'s runs with the values a run saved before a changed default was trained with."""
-    return OmegaConf.merge(OmegaConf.structured(Config(algo=cls())), _only_options_of(cls, PRE_OPTION_VALUES))
+    own = {"algo": PRE_OPTION_VALUES_OF.get(cls.name, {})}
+    return OmegaConf.merge(OmegaConf.structured(Config(algo=cls())), _only_options_of(cls, PRE_OPTION_VALUES), own)
 
 
 def saved_config(saved: dict[str, Any]) -> Any:
     """A run's saved config on its algorithm's schema: keys it lacks get the values it was trained with."""
     cls = _saved_algorithm(saved)
-    return OmegaConf.merge(_pre_option_defaults(cls), _only_options_of(cls, saved))
+    return OmegaConf.merge(_pre_option_defaults(cls), _saved_options(cls, saved))
 
 
 # Keys that set how long a run goes on or how it is run, not what it learns: a run folder
@@ -183,7 +203,7 @@ def comparable_saved(saved: Any) -> dict[str, Any]:
     taken at the value the run was trained with (:func:`saved_config`): its schema default,
     or the earlier behaviour where the default has changed since (``PRE_OPTION_VALUES``)."""
     cls = _saved_algorithm(saved)
-    return {**comparable(_pre_option_defaults(cls)), **comparable(_only_options_of(cls, saved))}
+    return {**comparable(_pre_option_defaults(cls)), **comparable(_saved_options(cls, saved))}
 
 
 def config_diff(saved: Any, requested: Any) -> list[str]:

@@ -8,8 +8,9 @@
 Data path: a ``Collector`` over the batched ``SwarmAvoidanceEnv`` yields complete
 episodes (``trajs_per_batch``) → ``EpisodeReplayBuffer`` (one padded episode per row) →
 batches of episodes → the algorithm's loss → Adam → target update (on-policy learners,
-COMA, skip the buffer and update once on each collected batch); per-episode metrics,
-losses and ε go to TensorBoard, checkpoints and a JSON summary to the run folder.
+COMA, skip the buffer and update on each collected batch); per-episode metrics, losses,
+ε and the gradient steps of actor and critic go to TensorBoard, checkpoints and a JSON
+summary to the run folder.
 """
 from __future__ import annotations
 
@@ -156,6 +157,7 @@ class Trainer:
             device=cfg.device)
         self.episodes = 0
         self.updates = 0
+        self.gradient_steps = {"actor": 0, "critic": 0}  # optimiser steps of each parameter group
         self.update_credit = 0.0
         self.elapsed_before = 0.0
         self.frames = 0  # environment steps of the episodes trained on (counters/total_frames)
@@ -190,7 +192,8 @@ class Trainer:
             "learner": self.learner.state_dict(),
             "buffer_file": buffer_file,
             "counters": {"episodes": self.episodes, "updates": self.updates, "update_credit": self.update_credit,
-                         "elapsed": self.elapsed(), "frames": self.frames, "timers": dict(self.timers)},
+                         "elapsed": self.elapsed(), "frames": self.frames, "timers": dict(self.timers),
+                         "gradient_steps": dict(self.gradient_steps)},
             "recent": {key: list(values) for key, values in self.recent.items()},
             "first_success": dict(self.first_success),
             "best": dict(self.best),
@@ -208,6 +211,8 @@ class Trainer:
         self.update_credit, self.elapsed_before = float(counters["update_credit"]), float(counters["elapsed"])
         self.frames = int(counters.get("frames", 0))  # checkpoints before format 2 have no frame count or timers
         self.timers.update(counters.get("timers", {}))
+        # before the count existed every update stepped both groups
+        self.gradient_steps.update(counters.get("gradient_steps", dict.fromkeys(self.gradient_steps, self.updates)))
         for key, values in state["recent"].items():
             self.recent[key].extend(values)
         self.first_success = dict(state["first_success"])
@@ -245,6 +250,8 @@ class Trainer:
     def _log_counters(self) -> None:
         """Frames and timers beside the episode axis, so runs of other batch sizes compare."""
         self.logger.log_scalar("counters/total_frames", self.frames, step=self.episodes)
+        for group, steps in self.gradient_steps.items():
+            self.logger.log_scalar(f"counters/gradient_steps_{group}", steps, step=self.episodes)
         for key, value in self.timers.items():
             self.logger.log_scalar(f"time/{key}", value, step=self.episodes)
 
@@ -326,14 +333,17 @@ class Trainer:
                 self.frames += int(batch.get(MASK_KEY).sum())
                 self.learner.exploration.step(k)
                 with self._timed("update_s"):
-                    if self.learner.on_policy:  # e.g. COMA: each fresh batch once, no replay buffer
-                        info = self.learner.update(batch)
-                        self.updates += 1
+                    if self.learner.on_policy:  # e.g. COMA: each fresh batch right away, no replay buffer
+                        info, steps = self.learner.update_on_policy(batch)
                     else:
                         self.buffer.extend(batch)
-                        for _ in range(self._updates_for(k)):
+                        count = self._updates_for(k)
+                        for _ in range(count):
                             info = self.learner.update(self.buffer.sample())
-                            self.updates += 1
+                        steps = dict.fromkeys(self.gradient_steps, count)
+                    self.updates += steps["critic"]
+                    for group, count in steps.items():
+                        self.gradient_steps[group] += count
                     collector.update_policy_weights_()
                 if info:
                     for key, value in info.items():
@@ -368,20 +378,15 @@ class Trainer:
         rewards = list(self.recent["episode_reward"])
         summary = {
             "algo": self.cfg.algo.name, "env": self.cfg.env.name, "reward": self.cfg.reward, "seed": self.cfg.seed,
-            "episodes": self.episodes, "updates": self.updates, "wall_time_s": self.elapsed(),
-            "train_last100_reward_mean": _mean(rewards),
-            "train_last100_reward_std": _std(rewards),
+            "episodes": self.episodes, "updates": self.updates, "gradient_steps": dict(self.gradient_steps),
+            "wall_time_s": self.elapsed(),
+            "train_last100_reward_mean": _mean(rewards), "train_last100_reward_std": _std(rewards),
             "train_last100_success": _mean(self.recent["success"]),
-            "eval": test["best"],
-            "eval_last": test["last"],
-            "eval_best_episode": test["best_episode"],
-            "validation_last": self.last_eval,
-            "time_to_success_s": self.first_success,
-            "total_frames": self.frames,
-            "time_s": dict(self.timers),
+            "eval": test["best"], "eval_last": test["last"], "eval_best_episode": test["best_episode"],
+            "validation_last": self.last_eval, "time_to_success_s": self.first_success,
+            "total_frames": self.frames, "time_s": dict(self.timers),
             "checkpoint": str(self.checkpoint_path),
-            "logs": str(self.run_dir / self.cfg.logger),
-            "tensorboard": str(self.run_dir / "tensorboard"),
+            "logs": str(self.run_dir / self.cfg.logger), "tensorboard": str(self.run_dir / "tensorboard"),
         }
         save_json(self.run_dir / SUMMARY, summary)
         return summary

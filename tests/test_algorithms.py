@@ -72,15 +72,29 @@ def test_algorithm_trains_without_nan(tmp_path, algo, env, reward):
     assert all(math.isfinite(v) for v in summary["eval"].values())
     for name, params in trainer.learner.parameters.items():
         assert all(torch.isfinite(p).all() for p in params), name
-    if trainer.learner.on_policy:  # each collected batch once, no replay
-        assert trainer.buffer is None and summary["updates"] == summary["episodes"] // 8
+    if trainer.learner.on_policy:  # each collected batch right away, no replay: one critic step per episode
+        assert trainer.buffer is None and summary["updates"] == summary["episodes"]
+        assert summary["gradient_steps"] == {"actor": summary["episodes"] // 8, "critic": summary["episodes"]}
+    else:
+        assert summary["gradient_steps"] == {"actor": summary["updates"], "critic": summary["updates"]}
     assert (tmp_path / "checkpoint.pt").is_file()
 
 
 def test_on_policy_run_resumes(tmp_path):
     first = Trainer(make_cfg(tmp_path, "algo=coma", "train.episodes=8")).run()
     second = Trainer(make_cfg(tmp_path, "algo=coma", "train.resume=true")).run()
-    assert second["episodes"] == 16 and second["updates"] == first["updates"] + 1
+    assert second["episodes"] == 16 and second["updates"] == first["updates"] + 8
+    assert second["gradient_steps"] == {"actor": first["gradient_steps"]["actor"] + 1, "critic": second["updates"]}
+
+
+@pytest.mark.parametrize("tuning, actor, critic", [("shared", 2, 16), ("legacy", 2, 2)])
+def test_coma_takes_its_critic_steps_per_episode_and_one_actor_step_per_batch(tmp_path, tuning, actor, critic):
+    trainer = Trainer(make_cfg(tmp_path, "algo=coma", f"tuning={tuning}"))
+    summary = trainer.run()
+    assert summary["gradient_steps"] == {"actor": actor, "critic": critic}
+    for group, steps in summary["gradient_steps"].items():  # Adam's own count of its steps
+        assert {int(s["step"]) for s in trainer.learner.optimizers[group].state.values()} == {steps}
+
 
 
 def test_help_lists_the_algorithms_not_their_schemas(tmp_path):

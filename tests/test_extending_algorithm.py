@@ -17,11 +17,13 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.objectives.utils import distance_loss
 
-from code_torchrl.algorithms import ALGORITHMS, ExplorationConfig, Learner, OffPolicyConfig, TaskSpec, register_algorithm
+from code_torchrl.algorithms import (ALGORITHMS, ExplorationConfig, Learner, OffPolicyConfig, TaskSpec, algo_config,
+                                     register_algorithm)
 from code_torchrl.config import validate
+from code_torchrl.environment import make_env
 from code_torchrl.errors import check
 from code_torchrl.losses import EpisodeLoss, td_target
-from code_torchrl.models import AgentCritic
+from code_torchrl.models import AgentCritic, EgoFrameFeatures
 from code_torchrl.train import Trainer
 from code_torchrl.trained_actor import load_actor
 
@@ -63,7 +65,8 @@ class ToyConfig(OffPolicyConfig):
 
     def build(self, task: TaskSpec, exploration: ExplorationConfig) -> Learner:
         actor, explore = self.actor_and_exploration(task, exploration)
-        critic = AgentCritic(task.n_agents, task.obs_dim, hidden_size=self.critic_width)
+        critic = AgentCritic(task.n_agents, task.obs_dim, hidden_size=self.critic_width,
+                             features=self.critic_input(task))
         return self.learner(actor, explore, ToyLoss(actor, critic, n_agents=task.n_agents, gamma=self.gamma))
 
 
@@ -73,7 +76,6 @@ defaults:
   - toy_schema
   - _self_
 
-actor_lr: 1.0e-3
 critic_width: 8
 """
 
@@ -100,11 +102,12 @@ def compose_toy(searchpath: str, *overrides: str):
 
 def test_the_toy_algorithm_composes_trains_and_its_actor_loads(toy, tmp_path):
     cfg = compose_toy(toy, *SMALL, f"run_dir={tmp_path / 'run'}")
-    assert cfg.algo.name == "toy" and cfg.algo.critic_width == 8 and cfg.algo.actor_lr == 1e-3
+    assert cfg.algo.name == "toy" and cfg.algo.critic_width == 8 and cfg.algo.actor_lr == 5e-4  # the shared rate
     trainer = Trainer(cfg)
     summary = trainer.run()
     assert summary["algo"] == "toy" and summary["updates"] > 0
     assert isinstance(trainer.learner.loss, ToyLoss) and trainer.buffer is not None
+    assert type(trainer.learner.loss.value_network.features) is type(trainer.learner.actor.features)  # the same input
     actor, saved = load_actor(tmp_path / "run" / "checkpoint.pt", which="last")
     assert saved["algo"]["critic_width"] == 8
     for p, q in zip(actor.parameters(), trainer.learner.actor.parameters()):
@@ -128,3 +131,14 @@ def test_a_name_is_registered_once(toy):
         register_algorithm(OtherToy)
     register_algorithm(ToyConfig)  # the same class again: a re-imported module is no conflict
     assert ALGORITHMS["toy"] is ToyConfig
+
+
+def test_the_fairness_checks_see_the_toy_as_any_other_algorithm(toy):
+    """tests/test_fairness.py iterates over ALGORITHMS: the toy, once registered, is one of them."""
+    from test_fairness import critics, feature_config
+
+    cfg = compose_toy(toy, "env=3u2o", "run_dir=.")
+    learner = algo_config(cfg.algo).build(TaskSpec.of(make_env(cfg, 1, 0)), ExplorationConfig())
+    assert "toy" in ALGORITHMS and feature_config(learner.actor.features)[0] is EgoFrameFeatures
+    assert [feature_config(c.features) for c in critics(learner)] == [feature_config(learner.actor.features)]
+    assert learner.grad_clip == 10.0 and learner.optimizers["critic"].param_groups[0]["lr"] == 1e-3

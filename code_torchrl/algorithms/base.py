@@ -16,11 +16,12 @@ from typing import Any, ClassVar, TypeVar
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
+from torch import nn
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.objectives import LossModule, SoftUpdate
 
 from code_torchrl.errors import ConfigError, check
-from code_torchrl.models import FEATURES, ActorSpec, AnnealedEpsilon, EpsilonMixExploration, GRUActor, build_actor
+from code_torchrl.models import FEATURES, ActorSpec, AnnealedEpsilon, EpsilonMixExploration, GRUActor, build_actor, make_features
 
 from .learner import Learner
 
@@ -72,9 +73,20 @@ class TaskSpec:
                    n_obstacles=base.n_obstacles, rules=base.rules)
 
 
+#: the default of ``algo.actor_features`` and ``algo.critic_features``: whatever ``algo.features`` is
+FOLLOW_FEATURES = "${.features}"
+
+
 @dataclass
 class AlgoConfig(ABC):
-    """Settings every algorithm has (``algo.*``); a subclass adds its own and builds its learner."""
+    """Settings every algorithm has (``algo.*``); a subclass adds its own and builds its learner.
+
+    The inputs and the optimiser settings live here, once, so that every algorithm is compared
+    on the same terms: the same per-agent feature map for its actor and every critic
+    (``features``), the same learning rates, gradient clip and gradient steps per collected
+    episode. An algorithm's YAML sets only what is its own; ``tuning=legacy``
+    (conf/tuning_keys/) restores the per-algorithm values of the earlier comparison.
+    """
 
     name: str = ""
     gamma: float = 0.99
@@ -82,22 +94,45 @@ class AlgoConfig(ABC):
     critic_lr: float = 1e-3
     grad_clip: float = 10.0
     hidden: int = 32
-    # actor input (code_torchrl.models.FEATURES): "raw" = the flattened world-frame observation
-    # (the paper's array); "ego" = the same vectors in the UAV's heading frame plus the way to
-    # its target; "ego_approach" = ego plus each sensed object's closest approach
-    actor_features: str = "ego"
+    # what every actor and critic reads of each agent's observation (code_torchrl.models.FEATURES):
+    # "raw" = the flattened world-frame observation (the paper's array); "ego" = the same vectors
+    # in the UAV's heading frame plus the way to its target; "ego_approach" = ego plus each
+    # sensed object's closest approach
+    features: str = "ego"
+    # the actor's and the critics' input on their own; both follow algo.features unless set
+    actor_features: str = FOLLOW_FEATURES
+    critic_features: str = FOLLOW_FEATURES
     critic_hidden: int = 256
+    # gradient steps per collected episode: off-policy learners draw a replayed batch for each,
+    # on-policy ones (COMA) take them as critic passes over the fresh batch
+    updates_per_episode: float = 1.0
 
-    #: whether the learner updates once on each collected batch (no replay buffer)
+    #: whether the learner updates on each collected batch right away (no replay buffer)
     on_policy: ClassVar[bool] = False
+    #: shared settings (``actor_lr``, ``critic_lr``, ``grad_clip``, ``updates_per_episode``,
+    #: ``features``) this algorithm sets otherwise by default, each with the reason (tests/test_fairness.py)
+    tuning_exceptions: ClassVar[dict[str, str]] = {}
+
+    def __post_init__(self) -> None:
+        # Hydra resolves the interpolation; a config built in Python resolves it here
+        for key in ("actor_features", "critic_features"):
+            if getattr(self, key) == FOLLOW_FEATURES:
+                setattr(self, key, self.features)
 
     def check(self) -> None:
         """One-line :class:`~code_torchrl.errors.ConfigError` for a value out of range."""
         features = " | ".join(FEATURES)
-        check(self.actor_features in FEATURES, "algo.actor_features", self.actor_features, features)
+        for key in ("features", "actor_features", "critic_features"):
+            check(getattr(self, key) in FEATURES, f"algo.{key}", getattr(self, key), features)
         for key in ("actor_lr", "critic_lr", "grad_clip"):
             check(getattr(self, key) > 0, f"algo.{key}", getattr(self, key), "> 0")
         check(0.0 <= self.gamma < 1.0, "algo.gamma", self.gamma, "[0, 1)")
+        check(self.updates_per_episode >= 0, "algo.updates_per_episode", self.updates_per_episode, ">= 0")
+
+    def critic_input(self, task: TaskSpec) -> nn.Module | None:
+        """The map every critic applies to each agent's observation first (``algo.critic_features``):
+        pass it as ``features=`` to the critic, so that the critics see what the actor sees."""
+        return make_features(self.critic_features, task.obs_shape)
 
     def actor_spec(self, task: TaskSpec) -> ActorSpec:
         """The actor this algorithm trains (saved in checkpoints to rebuild it alone)."""
@@ -125,7 +160,6 @@ class OffPolicyConfig(AlgoConfig):
 
     tau: float = 0.01
     batch_episodes: int = 32
-    updates_per_episode: float = 1.0
     buffer_episodes: int = 5000
     action_penalty: float = 0.0
 
@@ -134,7 +168,6 @@ class OffPolicyConfig(AlgoConfig):
         check(0.0 < self.tau <= 1.0, "algo.tau", self.tau, "(0, 1]")
         for key in ("batch_episodes", "buffer_episodes"):
             check(getattr(self, key) > 0, f"algo.{key}", getattr(self, key), "> 0")
-        check(self.updates_per_episode >= 0, "algo.updates_per_episode", self.updates_per_episode, ">= 0")
 
     def learner(self, actor: GRUActor, exploration: AnnealedEpsilon, loss: LossModule) -> Learner:
         """Adam on actor and critic, ``SoftUpdate(tau)`` of the target networks once per update."""

@@ -19,13 +19,23 @@ __all__ = ["ComaConfig"]
 @register_algorithm
 @dataclass
 class ComaConfig(AlgoConfig):
-    """:class:`~code_torchrl.losses.ComaLoss`: every collected batch is used once, right away."""
+    """:class:`~code_torchrl.losses.ComaLoss`: every collected batch is used right away, then dropped.
+
+    A batch of ``k`` episodes gets ``ceil(k * updates_per_episode)`` critic steps, as many as
+    the off-policy learners take for ``k`` episodes; the last ``actor_updates`` of them also
+    step the actor (the critic first fits the batch, as in pymarl's COMA, which takes one
+    critic step per time step and one actor step per batch).
+    """
 
     name: str = "coma"
     n_bins: int = 11
     td_lambda: float = 0.8
-    target_update_every: int = 200  # critic updates between hard copies of the target critic
+    # critic updates between hard copies of the target critic: every 5 batches of 8 episodes
+    # at one update per episode (pymarl: 200 critic steps, also about 5 batches)
+    target_update_every: int = 40
     entropy_coef: float = 0.0
+    # actor steps per collected batch: more would reuse its on-policy samples unweighted
+    actor_updates: int = 1
 
     on_policy: ClassVar[bool] = True
 
@@ -34,6 +44,7 @@ class ComaConfig(AlgoConfig):
         check(self.n_bins >= 2, "algo.n_bins", self.n_bins, ">= 2")
         check(0.0 <= self.td_lambda <= 1.0, "algo.td_lambda", self.td_lambda, "[0, 1]")
         check(self.target_update_every >= 1, "algo.target_update_every", self.target_update_every, ">= 1")
+        check(self.actor_updates >= 1, "algo.actor_updates", self.actor_updates, "an int >= 1")
 
     def actor_spec(self, task: TaskSpec) -> ActorSpec:
         return ActorSpec(obs_shape=task.obs_shape, n_agents=task.n_agents, hidden=self.hidden,
@@ -43,10 +54,12 @@ class ComaConfig(AlgoConfig):
         actor = build_actor(self.actor_spec(task))
         explore = CategoricalExploration(actor.bins, eps_init=exploration.eps_start, eps_end=exploration.eps_end,
                                          annealing_episodes=exploration.anneal_episodes, logits_key=actor.out_key)
-        critic = ComaCritic(task.n_agents, task.obs_dim, task.state_dim, self.n_bins, hidden_size=self.critic_hidden)
+        critic = ComaCritic(task.n_agents, task.obs_dim, task.state_dim, self.n_bins, hidden_size=self.critic_hidden,
+                            features=self.critic_input(task))
         loss = ComaLoss(actor, critic, n_agents=task.n_agents, n_bins=self.n_bins, gamma=self.gamma,
                         td_lambda=self.td_lambda, entropy_coef=self.entropy_coef)
         # TorchRL's HardUpdate copies on every (interval + 1)-th step
         updater = HardUpdate(loss, value_network_update_interval=self.target_update_every - 1)
         return Learner.assemble(actor, explore, loss, {"actor": self.actor_lr, "critic": self.critic_lr},
-                                self.grad_clip, updater, on_policy=True)
+                                self.grad_clip, updater, on_policy=True,
+                                updates_per_episode=self.updates_per_episode, actor_updates=self.actor_updates)

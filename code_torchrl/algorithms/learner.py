@@ -1,6 +1,8 @@
 """What the training loop needs from an algorithm: policies, loss, optimisers, target updates."""
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -11,7 +13,10 @@ from torchrl.objectives import HardUpdate, LossModule, SoftUpdate
 
 from code_torchrl.models import AnnealedEpsilon, GRUActor, make_policy, upgrade_central_critic_keys
 
-__all__ = ["Learner"]
+__all__ = ["LOSS_TERMS", "Learner"]
+
+#: the loss term each parameter group descends when it steps alone (every loss here names them so)
+LOSS_TERMS = {"actor": "loss_actor", "critic": "loss_value"}
 
 
 @dataclass
@@ -19,7 +24,7 @@ class Learner:
     """``policy`` acts in the collector (with exploration), ``eval_policy`` deterministically;
     ``loss`` maps an episode batch to ``loss_*`` terms; one Adam per parameter group
     (``actor``, ``critic``), clipped by global norm. On-policy learners (COMA) are updated
-    once on each collected batch instead of on replayed episodes."""
+    on each collected batch instead of on replayed episodes (:meth:`update_on_policy`)."""
 
     actor: GRUActor
     policy: TensorDictModuleBase
@@ -31,6 +36,8 @@ class Learner:
     target_updater: SoftUpdate | HardUpdate | None
     grad_clip: float
     on_policy: bool = False
+    updates_per_episode: float = 1.0  # on-policy: critic steps per episode of a collected batch
+    actor_updates: int = 1  # on-policy: actor steps per collected batch (the batch's last steps)
 
     @classmethod
     def assemble(
@@ -42,6 +49,8 @@ class Learner:
         grad_clip: float,
         target_updater: SoftUpdate | HardUpdate | None,
         on_policy: bool = False,
+        updates_per_episode: float = 1.0,
+        actor_updates: int = 1,
     ) -> Learner:
         """The learner around ``loss``: ``lrs`` gives the learning rate of ``actor`` and ``critic``."""
         parameters = {
@@ -59,6 +68,8 @@ class Learner:
             target_updater=target_updater,
             grad_clip=grad_clip,
             on_policy=on_policy,
+            updates_per_episode=updates_per_episode,
+            actor_updates=actor_updates,
         )
 
     def shield(self, shield: TensorDictModuleBase) -> None:
@@ -67,21 +78,43 @@ class Learner:
         self.policy = TensorDictSequential(self.policy, shield)
         self.eval_policy = TensorDictSequential(self.eval_policy, shield)
 
-    def update(self, batch: TensorDictBase) -> dict[str, float]:
-        """One gradient step on ``batch`` and one step of the target updater."""
+    def update(self, batch: TensorDictBase, groups: Sequence[str] | None = None) -> dict[str, float]:
+        """One gradient step on ``batch`` and one step of the target updater.
+
+        ``groups`` (default: all) names the parameter groups that step; a subset
+        backpropagates only its own terms (:data:`LOSS_TERMS`), e.g. a critic-only pass.
+        """
         out = self.loss(batch)
-        total = sum(out[key] for key in out.keys() if key.startswith("loss_"))
+        if groups is None:
+            groups = tuple(self.parameters)
+            total = sum(out[key] for key in out.keys() if key.startswith("loss_"))
+        else:
+            unknown = sorted(set(groups) - set(self.parameters))
+            if unknown:
+                raise ValueError(f"groups={list(groups)!r} is invalid; allowed: {' | '.join(self.parameters)}")
+            total = sum(out[LOSS_TERMS[name]] for name in groups)
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
         total.backward()
         info = {key: float(out[key].detach()) for key in out.keys()}
-        for name, params in self.parameters.items():
-            info[f"grad_norm_{name}"] = float(torch.nn.utils.clip_grad_norm_(params, self.grad_clip))
-        for opt in self.optimizers.values():
-            opt.step()
+        for name in groups:
+            info[f"grad_norm_{name}"] = float(torch.nn.utils.clip_grad_norm_(self.parameters[name], self.grad_clip))
+        for name in groups:
+            self.optimizers[name].step()
         if self.target_updater is not None:
             self.target_updater.step()
         return info
+
+    def update_on_policy(self, batch: TensorDictBase) -> tuple[dict[str, float], dict[str, int]]:
+        """The gradient steps on one fresh batch of ``k`` episodes: ``ceil(k * updates_per_episode)``
+        critic steps, the last ``actor_updates`` of them actor steps too; returns the last step's
+        info and the steps of each group (``{"actor": .., "critic": ..}``)."""
+        passes = math.ceil(round(batch.shape[0] * self.updates_per_episode, 9))
+        actor = min(self.actor_updates, passes)
+        info: dict[str, float] = {}
+        for step in range(passes):
+            info = self.update(batch, None if step >= passes - actor else ("critic",))
+        return info, {"actor": actor, "critic": passes}
 
     def state_dict(self) -> dict[str, Any]:
         return {

@@ -9,12 +9,10 @@ from code_torchrl.errors import ConfigError, check
 from code_torchrl.losses import MADDPGLoss
 from code_torchrl.models import (
     ACTOR_ENCODERS,
-    FEATURES,
     ActorSpec,
     CentralCritic,
     CriticEnsemble,
     StepMarginFeatures,
-    make_features,
 )
 
 from .base import ExplorationConfig, OffPolicyConfig, TaskSpec, register_algorithm
@@ -36,7 +34,6 @@ class MADDPGConfig(OffPolicyConfig):
     # "flat": the actor reads the whole observation as one vector (its weights fix n and m);
     # "set": the sensed objects as a set, the same weights for any swarm (models.SetEncoder)
     actor_encoder: str = "flat"
-    critic_features: str = "ego"  # algo.actor_features' choice for each agent's part of the joint observation
     critic_branch: int = 32  # width of each input branch of the centralised critic (the paper: 32)
     critic_depth: int = 1  # ReLU layers after the branches of the centralised critic (the paper: 1)
     # the critic also sees each UAV's swept safety margins of the step under the joint action
@@ -56,7 +53,6 @@ class MADDPGConfig(OffPolicyConfig):
         check(self.actor_encoder in ACTOR_ENCODERS, "algo.actor_encoder", self.actor_encoder, " | ".join(ACTOR_ENCODERS))
         check(self.actor_encoder != "set" or self.actor_features == "ego", "algo.actor_features", self.actor_features,
               "ego with algo.actor_encoder=set (the set encoder puts each row in the heading frame itself)")
-        check(self.critic_features in FEATURES, "algo.critic_features", self.critic_features, " | ".join(FEATURES))
         check(self.target_noise >= 0, "algo.target_noise", self.target_noise, ">= 0 (0 = no smoothing)")
         check(self.target_noise_clip > 0, "algo.target_noise_clip", self.target_noise_clip, "> 0")
         check(self.critic_depth >= 1, "algo.critic_depth", self.critic_depth, "an int >= 1")
@@ -77,7 +73,7 @@ class MADDPGConfig(OffPolicyConfig):
             margins = StepMarginFeatures(task.rules, task.n_agents, task.n_obstacles) if self.critic_margins else None
             return CentralCritic(task.n_agents, task.obs_dim, task.state_dim, branch_size=self.critic_branch,
                                  hidden_size=self.critic_hidden, depth=self.critic_depth,
-                                 features=make_features(self.critic_features, task.obs_shape), margins=margins)
+                                 features=self.critic_input(task), margins=margins)
 
         return CriticEnsemble([one(), one()]) if self.twin_critic else one()
 

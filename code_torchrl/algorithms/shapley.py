@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 from code_torchrl.errors import check
 from code_torchrl.losses import ShapleyLoss
@@ -21,15 +22,25 @@ class ShapleyConfig(OffPolicyConfig):
 
     name: str = "shapley"
     num_permutations: int = 5
-    exact_shapley: bool = False
+    # true: every coalition with its Shapley weight (n 2^(n-1) critic rows per step, no sampling
+    # noise); false: num_permutations sampled orderings (n M rows); null: exact where it takes
+    # no more rows than sampling, 2^(n-1) <= M (with M = 5: up to 3 UAVs)
+    exact_shapley: Optional[bool] = None
 
     def check(self) -> None:
         super().check()
         check(self.num_permutations > 0, "algo.num_permutations", self.num_permutations, "> 0")
 
+    def exact(self, n_agents: int) -> bool:
+        """Whether the learner of ``n_agents`` uses every coalition (``exact_shapley``, or its rule at null)."""
+        if self.exact_shapley is not None:
+            return self.exact_shapley
+        return 2 ** (n_agents - 1) <= self.num_permutations
+
     def build(self, task: TaskSpec, exploration: ExplorationConfig) -> Learner:
         actor, explore = self.actor_and_exploration(task, exploration)
-        critic = ShapleyCritic(task.n_agents, task.obs_dim, task.state_dim, hidden_size=self.critic_hidden)
+        critic = ShapleyCritic(task.n_agents, task.obs_dim, task.state_dim, hidden_size=self.critic_hidden,
+                               features=self.critic_input(task))
         loss = ShapleyLoss(actor, critic, n_agents=task.n_agents, num_permutations=self.num_permutations,
-                           exact=self.exact_shapley, gamma=self.gamma, action_penalty=self.action_penalty)
+                           exact=self.exact(task.n_agents), gamma=self.gamma, action_penalty=self.action_penalty)
         return self.learner(actor, explore, loss)

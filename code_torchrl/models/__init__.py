@@ -23,6 +23,7 @@ from .critics import (
     CriticEnsemble,
     ShapleyCritic,
     agent_one_hot,
+    per_agent_features,
     upgrade_central_critic_keys,
 )
 from .exploration import AnnealedEpsilon, CategoricalExploration, EpsilonMixExploration, epsilon_mixed_probs, make_policy
@@ -57,5 +58,6 @@ __all__ = [
     "heading_bins",
     "make_features",
     "make_policy",
+    "per_agent_features",
     "upgrade_central_critic_keys",
 ]

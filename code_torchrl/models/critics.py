@@ -23,9 +23,28 @@ __all__ = [
     "AgentCritic",
     "ShapleyCritic",
     "ComaCritic",
+    "per_agent_features",
     "agent_one_hot",
     "upgrade_central_critic_keys",
 ]
+
+
+def per_agent_features(features: nn.Module | None, observation: torch.Tensor, n_agents: int | None = None) -> torch.Tensor:
+    """``features`` applied to each agent's observation before a critic's own layers (as is for ``None``).
+
+    ``observation`` is the joint one ``[*, n * D]`` when ``n_agents`` is given (-> ``[*, n * F]``),
+    else one agent's ``[*, D]`` (-> ``[*, F]``); ``features.obs_shape`` (e.g. ``(V, 4, 2)``)
+    unflattens each ``D``. Every critic calls it, so all of them see what the actor sees.
+    """
+    if features is None:
+        return observation
+    if n_agents is None:
+        return features(observation.unflatten(-1, features.obs_shape))
+    return features(observation.unflatten(-1, (n_agents, *features.obs_shape))).flatten(-2)
+
+
+def _agent_input_dim(features: nn.Module | None, obs_dim: int) -> int:
+    return features.out_dim if features is not None else int(obs_dim)
 
 
 def _joint_of_branches(joint: nn.Linear, embeddings: Sequence[torch.Tensor], branch_size: int) -> torch.Tensor:
@@ -145,7 +164,7 @@ class CentralCritic(BranchCritic):
         if margins is not None and (action_dim != 1 or not state_dim):
             raise ValueError(f"margins need a scalar action and a state branch; got action_dim={action_dim!r}, "
                              f"state_dim={state_dim!r}")
-        obs_in = n * (features.out_dim if features is not None else int(obs_dim))
+        obs_in = n * _agent_input_dim(features, obs_dim)
         action_in = (action_dim + 1) * n + (margins.out_dim if margins is not None else 0)
         super().__init__([state_dim] * bool(state_dim) + [obs_in, action_in],
                          branch_size=branch_size, hidden_size=hidden_size, depth=depth)
@@ -176,9 +195,7 @@ class CentralCritic(BranchCritic):
                 raise ValueError("this critic sees the step margins of the action: pass state [*, S]")
             margins = self.margins(state, action * action_mask.to(action.dtype))
             a = torch.cat([a.expand(*margins.shape[:-1], a.shape[-1]), margins], -1)
-        if self.features is not None:
-            per_agent = observation.unflatten(-1, (self.n_agents, *self.features.obs_shape))
-            observation = self.features(per_agent).flatten(-2)
+        observation = per_agent_features(self.features, observation, self.n_agents)
         return self.branches_forward(*self._with_state(state, bool(self.state_dim), [observation, a]))
 
 
@@ -228,17 +245,21 @@ class AgentCritic(BranchCritic):
     """Per-agent critic ``Q_i(o_i, a_i)`` with parameters shared by the agents (VDN, IQL).
 
     ``forward(observation [*, n, D], action [*, n]) -> [*, n]``; branches: the agent's own
-    observation with its one-hot id (``agent_id=True``, so shared parameters can still
-    specialise, as FACMAC's critics), and its own action.
+    observation (through ``features`` first, e.g. ego-frame features) with its one-hot id
+    (``agent_id=True``, so shared parameters can still specialise, as FACMAC's critics), and
+    its own action.
     """
 
-    def __init__(self, n_agents: int, obs_dim: int, *, agent_id: bool = True, branch_size: int = 32, hidden_size: int = 256):
+    def __init__(self, n_agents: int, obs_dim: int, *, agent_id: bool = True, branch_size: int = 32, hidden_size: int = 256,
+                 features: nn.Module | None = None):
         self.n_agents, self.obs_dim, self.agent_id = int(n_agents), int(obs_dim), bool(agent_id)
-        super().__init__([self.obs_dim + (self.n_agents if agent_id else 0), 1],
+        obs_in = _agent_input_dim(features, obs_dim)
+        super().__init__([obs_in + (self.n_agents if agent_id else 0), 1],
                          branch_size=branch_size, hidden_size=hidden_size)
+        self.features = features
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        x = observation
+        x = per_agent_features(self.features, observation)
         if self.agent_id:
             ids = agent_one_hot(self.n_agents, x).expand(*x.shape[:-1], self.n_agents)
             x = torch.cat([x, ids], -1)
@@ -250,18 +271,23 @@ class ShapleyCritic(BranchCritic):
 
     ``forward(state [*, S] | None, observation [*, n * D], action [*, n], action_mask [*, n],
     agent [*, n]) -> [*, 1]``; the last branch takes ``[action * mask, mask, agent one-hot]``
-    (outside ``C + {i}``: action 0 *and* mask bit 0). ``state_dim=None`` drops the state branch.
+    (outside ``C + {i}``: action 0 *and* mask bit 0). ``state_dim=None`` drops the state branch;
+    ``features`` maps each agent's part of the joint observation first.
     """
 
-    def __init__(self, n_agents: int, obs_dim: int, state_dim: int | None, *, branch_size: int = 32, hidden_size: int = 256):
+    def __init__(self, n_agents: int, obs_dim: int, state_dim: int | None, *, branch_size: int = 32, hidden_size: int = 256,
+                 features: nn.Module | None = None):
         self.n_agents, self.obs_dim = int(n_agents), int(obs_dim)
         self.state_dim = int(state_dim) if state_dim else 0
-        dims = ([self.state_dim] if self.state_dim else []) + [self.n_agents * self.obs_dim, 3 * self.n_agents]
+        obs_in = self.n_agents * _agent_input_dim(features, obs_dim)
+        dims = ([self.state_dim] if self.state_dim else []) + [obs_in, 3 * self.n_agents]
         super().__init__(dims, branch_size=branch_size, hidden_size=hidden_size)
+        self.features = features
 
     def forward(self, state, observation, action, action_mask, agent) -> torch.Tensor:
         mask = action_mask.to(action.dtype)
         a, m, ag = torch.broadcast_tensors(action * mask, mask, agent.to(action.dtype))
+        observation = per_agent_features(self.features, observation, self.n_agents)
         return self.branches_forward(*self._with_state(state, bool(self.state_dim), [observation, torch.cat([a, m, ag], -1)]))
 
 
@@ -270,15 +296,18 @@ class ComaCritic(BranchCritic):
 
     ``forward(state [*, S] | None, observation [*, n * D], others [*, n * U], agent [*, n])
     -> [*, U]``; :meth:`action_inputs` builds ``others`` (every agent's one-hot bin, agent
-    ``i``'s own row zeroed) and ``agent`` for all agents at once.
+    ``i``'s own row zeroed) and ``agent`` for all agents at once; ``features`` maps each
+    agent's part of the joint observation first.
     """
 
     def __init__(self, n_agents: int, obs_dim: int, state_dim: int | None, n_bins: int, *,
-                 branch_size: int = 32, hidden_size: int = 256):
+                 branch_size: int = 32, hidden_size: int = 256, features: nn.Module | None = None):
         self.n_agents, self.obs_dim, self.n_bins = int(n_agents), int(obs_dim), int(n_bins)
         self.state_dim = int(state_dim) if state_dim else 0
-        dims = ([self.state_dim] if self.state_dim else []) + [self.n_agents * self.obs_dim, self.n_agents * (self.n_bins + 1)]
+        obs_in = self.n_agents * _agent_input_dim(features, obs_dim)
+        dims = ([self.state_dim] if self.state_dim else []) + [obs_in, self.n_agents * (self.n_bins + 1)]
         super().__init__(dims, out_dim=self.n_bins, branch_size=branch_size, hidden_size=hidden_size)
+        self.features = features
 
     def action_inputs(self, index: torch.Tensor, dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
         """``index [*, n]`` chosen bins -> ``(others [*, n (agent i), n * U], agent [n, n])``."""
@@ -291,4 +320,5 @@ class ComaCritic(BranchCritic):
     def forward(self, state, observation, others, agent) -> torch.Tensor:
         lead = torch.broadcast_shapes(others.shape[:-1], agent.shape[:-1])
         a = torch.cat([others.expand(*lead, -1), agent.to(others.dtype).expand(*lead, -1)], -1)
+        observation = per_agent_features(self.features, observation, self.n_agents)
         return self.branches_forward(*self._with_state(state, bool(self.state_dim), [observation, a]))

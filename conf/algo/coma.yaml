@@ -1,6 +1,6 @@
 # @package _global_
 # COMA (Foerster et al. 2018, pymarl's learner) on discretised headings, trained on-policy:
-# every collected batch is used once, right away (no replay buffer).
+# every collected batch is used right away, then dropped (no replay buffer).
 #
 # Bins: the paper samples "ten actions from [-90, 90] degrees"; linspace(-90, 90, 10) has no
 # 0 degrees, so a UAV could never fly straight. We use 11 bins with centres
@@ -10,20 +10,15 @@
 # from 0.5 to 0.01 (pymarl: over 100k steps; here 2000 episodes), per episode as for the
 # other algorithms. The loss evaluates the same eps-mixed policy.
 #
-# pymarl defaults: 8 episodes a batch, lr 5e-4 (pymarl: RMSprop, here Adam as everywhere),
-# TD(lambda = 0.8), gradient clip 10, hard target copy every 200 critic steps. pymarl
-# takes one critic step per time step of the batch (about T = 40 here); we take one per
-# batch, so 200 pymarl steps correspond to about 5 of ours.
+# pymarl's 8 episodes a batch. Gradient steps: as many critic steps per collected episode as
+# the off-policy learners take (algo.updates_per_episode, each a pass over the fresh batch),
+# one actor step per batch (algo.actor_updates); pymarl takes one critic step per time step
+# of the batch and one actor step. Learning rates and clip are the shared ones; pymarl's
+# (5e-4, one update per batch) are tuning=legacy's (conf/tuning_keys/legacy_coma.yaml).
 defaults:
   - coma_schema@algo  # code_torchrl/algorithms/coma.py
   - _self_
 
-algo:
-  target_update_every: 5
-  actor_lr: 5.0e-4
-  critic_lr: 5.0e-4
-  grad_clip: 10.0
-  entropy_coef: 0.0
 train:
   num_envs: 8
 exploration:

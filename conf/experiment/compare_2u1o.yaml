@@ -5,6 +5,8 @@
 #   code-report runs/results
 # The paper's objective (objective=paper): the setting of the results docs/results.md reports for it.
 # and the paper's learner: no target actor, one critic, no target smoothing (conf/learner/paper.yaml).
+# Every algorithm with the shared inputs and tuning (conf/tuning/shared.yaml); add tuning=legacy for the
+# per-algorithm settings of the runs docs/results.md reports.
 defaults:
   - override /objective: paper
   - override /learner: paper

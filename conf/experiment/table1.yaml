@@ -13,6 +13,8 @@
 # longer sweep, e.g. train.episodes=6000 exploration.anneal_episodes=4000.
 # The paper's objective (objective=paper): the setting of the results docs/results.md reports for it.
 # and the paper's learner: no target actor, one critic, no target smoothing (conf/learner/paper.yaml).
+# Every algorithm with the shared inputs and tuning (conf/tuning/shared.yaml); add tuning=legacy for the
+# per-algorithm settings of the runs docs/results.md reports.
 defaults:
   - override /objective: paper
   - override /learner: paper

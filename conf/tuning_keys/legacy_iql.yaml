@@ -1,0 +1,3 @@
+# tuning=legacy for algo=iql: the same settings as VDN's
+defaults:
+  - legacy_vdn
