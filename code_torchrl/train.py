@@ -8,7 +8,7 @@
 Data path: a ``Collector`` over the batched ``SwarmAvoidanceEnv`` yields complete
 episodes (``trajs_per_batch``) → ``EpisodeReplayBuffer`` (one padded episode per row) →
 batches of episodes → the algorithm's loss → Adam → target update (on-policy learners,
-COMA, skip the buffer and update on each collected batch); per-episode metrics, losses,
+COMA, MAPPO and IPPO, skip the buffer and update on each collected batch); per-episode metrics, losses,
 ε and the gradient steps of actor and critic go to TensorBoard, checkpoints and a JSON
 summary to the run folder.
 """
@@ -263,7 +263,9 @@ class Trainer:
                 value = float(values[row])
                 self.recent[key].append(value)
                 self.logger.log_scalar(f"train/{key}", value, step=step)
-        self.logger.log_scalar("train/epsilon", float(self.learner.exploration.eps), step=self.episodes)
+        eps = getattr(self.learner.exploration, "eps", None)  # PPO's Gaussian has none (loss/policy_std instead)
+        if eps is not None:
+            self.logger.log_scalar("train/epsilon", float(eps), step=self.episodes)
 
     def _evaluate(self) -> dict[str, float]:
         """Validation episodes; keeps the best actor so far (success rate, then reward)."""
@@ -333,7 +335,7 @@ class Trainer:
                 self.frames += int(batch.get(MASK_KEY).sum())
                 self.learner.exploration.step(k)
                 with self._timed("update_s"):
-                    if self.learner.on_policy:  # e.g. COMA: each fresh batch right away, no replay buffer
+                    if self.learner.on_policy:  # COMA, MAPPO, IPPO: each fresh batch right away, no replay buffer
                         info, steps = self.learner.update_on_policy(batch)
                     else:
                         self.buffer.extend(batch)
@@ -350,8 +352,10 @@ class Trainer:
                         self.logger.log_scalar(f"loss/{key}", value, step=self.episodes)
                 self._log_counters()
                 bar.update(k)
+                eps = getattr(self.learner.exploration, "eps", None)
                 bar.set_postfix(reward=f"{_mean(self.recent['episode_reward']):.2f}",
-                                success=f"{_mean(self.recent['success']):.2f}", eps=f"{float(self.learner.exploration.eps):.2f}")
+                                success=f"{_mean(self.recent['success']):.2f}",
+                                **({} if eps is None else {"eps": f"{float(eps):.2f}"}))
                 finished = self.episodes >= cfg.train.episodes or (
                     cfg.train.time_budget_s > 0 and self.elapsed() >= cfg.train.time_budget_s)
                 if self.episodes >= next_eval or finished:

@@ -3,7 +3,8 @@
 :class:`MADDPGLoss` (centralised critic, shared actor) and :class:`CoDeLoss` on top of it
 (CoDe and Naive Default: MADDPG plus a per-agent baseline); the paper's other comparisons
 :class:`VDNLoss`, :class:`IQLLoss` (both :class:`AgentQLoss`), :class:`ShapleyLoss`
-(SQDDPG) and :class:`ComaLoss`. :mod:`.episode` holds the batch layout and the base
+(SQDDPG) and :class:`ComaLoss`; :class:`EpisodePPOLoss` (MAPPO and IPPO: TorchRL's clipped PPO
+for the recurrent actor). :mod:`.episode` holds the batch layout and the base
 class, :mod:`.ops` the tensor helpers, :mod:`.diagnostics` :func:`masked_shift` (how far
 masking an agent moves a centralised critic's answers).
 """
@@ -15,6 +16,7 @@ from .diagnostics import MaskedShift, masked_shift
 from .episode import EpisodeBatch, EpisodeLoss
 from .iql import IQLLoss
 from .maddpg import MADDPGLoss
+from .ppo import EpisodePPOLoss
 from .ops import (
     agent_features,
     coalition_counterfactuals,
@@ -43,6 +45,7 @@ __all__ = [
     "VDNLoss",
     "EpisodeBatch",
     "EpisodeLoss",
+    "EpisodePPOLoss",
     "MaskedShift",
     "agent_features",
     "coalition_counterfactuals",

@@ -101,5 +101,5 @@ def test_help_lists_the_algorithms_not_their_schemas(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "code_torchrl.train", "--help"], capture_output=True, text=True,
                           cwd=tmp_path, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert "algo: code, coma, iql, maddpg, naive_default, shapley, vdn" in proc.stdout
+    assert "algo: code, coma, ippo, iql, maddpg, mappo, naive_default, shapley, vdn" in proc.stdout
     assert "_schema" not in proc.stdout and "learner: paper, td3" in proc.stdout

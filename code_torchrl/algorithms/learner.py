@@ -11,7 +11,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.objectives import HardUpdate, LossModule, SoftUpdate
 
-from code_torchrl.models import AnnealedEpsilon, GRUActor, make_policy, upgrade_central_critic_keys
+from code_torchrl.models import AnnealedEpsilon, GaussianSampler, GRUActor, make_policy, upgrade_central_critic_keys
 
 __all__ = ["LOSS_TERMS", "Learner"]
 
@@ -23,13 +23,14 @@ LOSS_TERMS = {"actor": "loss_actor", "critic": "loss_value"}
 class Learner:
     """``policy`` acts in the collector (with exploration), ``eval_policy`` deterministically;
     ``loss`` maps an episode batch to ``loss_*`` terms; one Adam per parameter group
-    (``actor``, ``critic``), clipped by global norm. On-policy learners (COMA) are updated
-    on each collected batch instead of on replayed episodes (:meth:`update_on_policy`)."""
+    (``actor``, ``critic``), clipped by global norm. On-policy learners (COMA, and MAPPO/IPPO's
+    :class:`~code_torchrl.algorithms.ppo.PPOLearner`) are updated on each collected batch
+    instead of on replayed episodes (:meth:`update_on_policy`)."""
 
     actor: GRUActor
     policy: TensorDictModuleBase
     eval_policy: TensorDictModuleBase
-    exploration: AnnealedEpsilon
+    exploration: AnnealedEpsilon | GaussianSampler
     loss: LossModule
     optimizers: dict[str, torch.optim.Optimizer]
     parameters: dict[str, list[torch.nn.Parameter]]
@@ -43,7 +44,7 @@ class Learner:
     def assemble(
         cls,
         actor: GRUActor,
-        exploration: AnnealedEpsilon,
+        exploration: AnnealedEpsilon | GaussianSampler,
         loss: LossModule,
         lrs: dict[str, float],
         grad_clip: float,
@@ -51,10 +52,16 @@ class Learner:
         on_policy: bool = False,
         updates_per_episode: float = 1.0,
         actor_updates: int = 1,
+        actor_extra: Sequence[torch.nn.Parameter] = (),
+        **fields: Any,
     ) -> Learner:
-        """The learner around ``loss``: ``lrs`` gives the learning rate of ``actor`` and ``critic``."""
+        """The learner around ``loss``: ``lrs`` gives the learning rate of ``actor`` and ``critic``.
+
+        ``actor_extra``: parameters outside the actor that its group also trains (PPO's log-std);
+        ``fields``: a subclass's own fields.
+        """
         parameters = {
-            "actor": list(loss.actor_network_params.values(True, True)),
+            "actor": [*loss.actor_network_params.values(True, True), *actor_extra],
             "critic": list(loss.value_network_params.values(True, True)),
         }
         return cls(
@@ -70,6 +77,7 @@ class Learner:
             on_policy=on_policy,
             updates_per_episode=updates_per_episode,
             actor_updates=actor_updates,
+            **fields,
         )
 
     def shield(self, shield: TensorDictModuleBase) -> None:

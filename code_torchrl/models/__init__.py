@@ -2,7 +2,8 @@
 
 * :mod:`.actors` - the shared recurrent actor (continuous, or over heading bins for COMA)
   and :class:`ActorSpec`, what a checkpoint saves to rebuild it;
-* :mod:`.exploration` - the paper's epsilon mix, COMA's categorical sampler, policies;
+* :mod:`.exploration` - the paper's epsilon mix, COMA's categorical sampler, PPO's Gaussian
+  sampler, policies;
 * :mod:`.critics` - the paper's branch layout (:class:`BranchCritic`) and the critics
   built on it, twin critics (:class:`CriticEnsemble`);
 * :mod:`.shield` - the one-step safety shield that may follow the actor;
@@ -17,16 +18,25 @@ Nothing here depends on the objectives in ``code_torchrl.losses``.
 from .actors import ACTOR_ENCODERS, ActorSpec, CategoricalGRUActor, GRUActor, GRUActorNet, build_actor, heading_bins
 from .critics import (
     AgentCritic,
+    AgentValueCritic,
     BranchCritic,
     CentralCritic,
     ComaCritic,
     CriticEnsemble,
     ShapleyCritic,
+    StateValueCritic,
     agent_one_hot,
     per_agent_features,
     upgrade_central_critic_keys,
 )
-from .exploration import AnnealedEpsilon, CategoricalExploration, EpsilonMixExploration, epsilon_mixed_probs, make_policy
+from .exploration import (
+    AnnealedEpsilon,
+    CategoricalExploration,
+    EpsilonMixExploration,
+    GaussianSampler,
+    epsilon_mixed_probs,
+    make_policy,
+)
 from .set_encoder import SetEncoder
 from .shield import OneStepShield
 from .features import FEATURES, ClosestApproachFeatures, EgoFrameFeatures, StepMarginFeatures, make_features
@@ -35,6 +45,7 @@ __all__ = [
     "ACTOR_ENCODERS",
     "ActorSpec",
     "AgentCritic",
+    "AgentValueCritic",
     "AnnealedEpsilon",
     "BranchCritic",
     "ClosestApproachFeatures",
@@ -46,11 +57,13 @@ __all__ = [
     "EgoFrameFeatures",
     "EpsilonMixExploration",
     "FEATURES",
+    "GaussianSampler",
     "GRUActor",
     "GRUActorNet",
     "OneStepShield",
     "SetEncoder",
     "ShapleyCritic",
+    "StateValueCritic",
     "StepMarginFeatures",
     "agent_one_hot",
     "build_actor",

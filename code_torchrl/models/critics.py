@@ -10,6 +10,7 @@ for ``C`` counterfactual actions.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -23,6 +24,8 @@ __all__ = [
     "AgentCritic",
     "ShapleyCritic",
     "ComaCritic",
+    "StateValueCritic",
+    "AgentValueCritic",
     "per_agent_features",
     "agent_one_hot",
     "upgrade_central_critic_keys",
@@ -322,3 +325,55 @@ class ComaCritic(BranchCritic):
         a = torch.cat([others.expand(*lead, -1), agent.to(others.dtype).expand(*lead, -1)], -1)
         observation = per_agent_features(self.features, observation, self.n_agents)
         return self.branches_forward(*self._with_state(state, bool(self.state_dim), [observation, a]))
+
+
+def _agent_rows(features: nn.Module | None, observation: torch.Tensor, obs_ndim: int) -> torch.Tensor:
+    """Each agent's observation ``[*, n, *obs_shape]`` through ``features`` -> ``[*, n, F]``."""
+    return per_agent_features(features, observation.flatten(-obs_ndim))
+
+
+class StateValueCritic(BranchCritic):
+    """MAPPO's centralised value ``V(s, o_1..o_n)`` of the team, one copy per agent.
+
+    ``forward(state [*, S] | None, observation [*, n, *obs_shape]) -> [*, n, 1]``: the team
+    shares one reward, so there is one value; it is repeated along the agent dimension so that
+    each UAV's advantage sits beside its own log-probability (TorchRL's multi-agent layout).
+    Branches: the global state and the joint observation, each agent's part through
+    ``features`` first. ``state_dim=None`` or 0 drops the state branch.
+    """
+
+    def __init__(self, n_agents: int, obs_shape: Sequence[int], state_dim: int | None, *, branch_size: int = 32,
+                 hidden_size: int = 256, features: nn.Module | None = None):
+        self.n_agents, self.obs_shape = int(n_agents), tuple(int(s) for s in obs_shape)
+        self.state_dim = int(state_dim) if state_dim else 0
+        obs_in = self.n_agents * _agent_input_dim(features, math.prod(self.obs_shape))
+        super().__init__([self.state_dim] * bool(self.state_dim) + [obs_in], branch_size=branch_size,
+                         hidden_size=hidden_size)
+        self.features = features
+
+    def forward(self, state: torch.Tensor | None, observation: torch.Tensor) -> torch.Tensor:
+        joint = _agent_rows(self.features, observation, len(self.obs_shape)).flatten(-2)
+        value = self.branches_forward(*self._with_state(state, bool(self.state_dim), [joint]))
+        return value.unsqueeze(-2).expand(*value.shape[:-1], self.n_agents, 1)
+
+
+class AgentValueCritic(BranchCritic):
+    """IPPO's per-agent value ``V(o_i)``, parameters shared by the agents.
+
+    ``forward(observation [*, n, *obs_shape]) -> [*, n, 1]``; one branch: the agent's own
+    observation through ``features``, with its one-hot id (``agent_id=True``, as
+    :class:`AgentCritic`), so each UAV is valued from what it senses alone.
+    """
+
+    def __init__(self, n_agents: int, obs_shape: Sequence[int], *, agent_id: bool = True, branch_size: int = 32,
+                 hidden_size: int = 256, features: nn.Module | None = None):
+        self.n_agents, self.obs_shape, self.agent_id = int(n_agents), tuple(int(s) for s in obs_shape), bool(agent_id)
+        obs_in = _agent_input_dim(features, math.prod(self.obs_shape)) + (self.n_agents if agent_id else 0)
+        super().__init__([obs_in], branch_size=branch_size, hidden_size=hidden_size)
+        self.features = features
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        x = _agent_rows(self.features, observation, len(self.obs_shape))
+        if self.agent_id:
+            x = torch.cat([x, agent_one_hot(self.n_agents, x).expand(*x.shape[:-1], self.n_agents)], -1)
+        return self.branches_forward(x)

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey, unravel_key
+from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from .actors import CategoricalGRUActor, GRUActor
@@ -16,6 +18,7 @@ __all__ = [
     "AnnealedEpsilon",
     "EpsilonMixExploration",
     "CategoricalExploration",
+    "GaussianSampler",
     "epsilon_mixed_probs",
     "make_policy",
 ]
@@ -140,6 +143,52 @@ class CategoricalExploration(AnnealedEpsilon):
         tensordict.set(self.action_key, bins[index].unsqueeze(-1))
         tensordict.set(self.index_key, index.unsqueeze(-1))
         tensordict.set(self.epsilon_key, logits.new_full((*logits.shape[:-2], 1), eps))
+        return tensordict
+
+
+class GaussianSampler(TensorDictModuleBase):
+    """The Gaussian policy ``a ~ N(loc, exp(log_std)^2)`` around the actor's deterministic action (PPO).
+
+    ``log_std`` ``[action_dim]`` is a learned parameter, the same for every state and UAV, so
+    the actor itself stays the deterministic one every tool flies (``loc`` is the mean and the
+    action evaluations take). Writes ``action_key`` unclamped: the environment clamps to
+    [-1, 1], and the loss scores the sample the policy drew. Samples only under exploration
+    type ``RANDOM`` (or unset), else writes ``loc``. Nothing anneals: :meth:`step` is there for
+    the training loop, which steps every exploration module once per episode.
+    """
+
+    def __init__(
+        self,
+        *,
+        init_std: float = 0.5,
+        action_dim: int = 1,
+        loc_key: NestedKey = ("agents", "loc"),
+        action_key: NestedKey = ("agents", "action"),
+    ):
+        super().__init__()
+        if not init_std > 0:
+            raise ValueError(f"init_std={init_std!r} is invalid; allowed: a float > 0")
+        self.log_std = nn.Parameter(torch.full((int(action_dim),), math.log(init_std)))
+        self.loc_key = unravel_key(loc_key)
+        self.action_key = unravel_key(action_key)
+        self.in_keys = [self.loc_key]
+        self.out_keys = [self.action_key]
+
+    @property
+    def std(self) -> torch.Tensor:
+        return self.log_std.exp()
+
+    def step(self, episodes: int = 1) -> None:
+        """Nothing to anneal: the policy learns its own spread."""
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        loc = tensordict.get(self.loc_key)
+        if _explores():
+            with torch.no_grad():
+                action = loc + torch.randn_like(loc) * self.std
+        else:
+            action = loc
+        tensordict.set(self.action_key, action)
         return tensordict
 
 
