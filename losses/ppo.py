@@ -186,5 +186,6 @@ class EpisodePPOLoss(MAPPOLoss):
             "entropy": (0.5 * math.log(2 * math.pi * math.e) + std.log()).sum(),
             "policy_std": std.mean(),
             "clip_fraction": ((lw < low) | (lw > high)).float().mean(),
-            "kl_approx": (-lw).mean(),
+            # KL(old || new) by Schulman's low-variance estimator (ratio - 1) - log ratio, never negative
+            "kl_approx": (lw.exp() - 1 - lw).mean(),
         }, batch_size=[])

@@ -155,6 +155,10 @@ class GaussianSampler(TensorDictModuleBase):
     [-1, 1], and the loss scores the sample the policy drew. Samples only under exploration
     type ``RANDOM`` (or unset), else writes ``loc``. Nothing anneals: :meth:`step` is there for
     the training loop, which steps every exploration module once per episode.
+
+    A Normal clamped by the environment rather than a ``TanhNormal``: the actor's ``loc`` is
+    already tanh-squashed, and a ``TanhNormal`` would need an unsquashed head (another actor and
+    checkpoint layout) whose deterministic action is not the distribution's mean.
     """
 
     def __init__(
