@@ -1,7 +1,9 @@
-"""Untrained code-train checkpoints written without training (for evaluation and export tests)."""
+"""Untrained code-train checkpoints written without training (for evaluation and export tests), and the
+digest of a state dict that pins a default's parameters across code changes."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -27,3 +29,13 @@ def write_untrained_checkpoint(path: Path, env: str = "3u2o", seed: int = 0, ove
     save_checkpoint(path, {"format": 3, "config": OmegaConf.to_container(cfg, resolve=True), "learner": learner.state_dict(),
                            "actor_spec": dataclasses.asdict(algo.actor_spec(task))})
     return path
+
+
+def state_digest(state: dict) -> str:
+    """Sixteen hex digits of a state dict's tensor names and bytes, in order: equal iff drawn equally."""
+    h = hashlib.sha256()
+    for key, value in state.items():
+        if isinstance(value, torch.Tensor):
+            h.update(key.encode())
+            h.update(value.detach().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]

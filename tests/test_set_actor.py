@@ -5,7 +5,6 @@ set actor is checked in test_export.py)."""
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -24,7 +23,7 @@ from code_torchrl.models import ActorSpec, EgoFrameFeatures, GRUActor, SetEncode
 from code_torchrl.trained_actor import load_actor
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _checkpoints import write_untrained_checkpoint  # noqa: E402
+from _checkpoints import state_digest, write_untrained_checkpoint  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -173,15 +172,6 @@ def test_a_3u2o_set_actor_flies_5u3o_through_code_eval(tmp_path):
 
 
 # ------------------------------------------------------------- the default stays as it was
-def _digest(state: dict) -> str:
-    h = hashlib.sha256()
-    for key, value in state.items():
-        if isinstance(value, torch.Tensor):
-            h.update(key.encode())
-            h.update(value.detach().contiguous().numpy().tobytes())
-    return h.hexdigest()[:16]
-
-
 # recorded with the code before algo.actor_encoder existed (3U2O task, torch.manual_seed(0))
 FLAT_ACTOR_DIGEST, FLAT_ACTOR_NEXT_DRAW = "518b8cb88a12f89a", 0.911191999912262
 CODE_LEARNER_DIGEST, CODE_LEARNER_NEXT_DRAW = "677b01f97e4a8240", 0.35026729106903076
@@ -194,7 +184,7 @@ def test_the_default_flat_actor_draws_what_it_drew_before(name):
     assert cfg.actor_encoder == "flat" and cfg.actor_spec(task).encoder == "flat"
     torch.manual_seed(0)
     actor = cfg.actor_and_exploration(task, ExplorationConfig())[0]
-    assert (_digest(actor.state_dict()), torch.rand(1).item()) == (FLAT_ACTOR_DIGEST, FLAT_ACTOR_NEXT_DRAW)
+    assert (state_digest(actor.state_dict()), torch.rand(1).item()) == (FLAT_ACTOR_DIGEST, FLAT_ACTOR_NEXT_DRAW)
     torch.manual_seed(0)  # the code path before the option: the actor built by hand
     by_hand = GRUActor((5, 4, 2), 3, hidden_size=32, gru_size=32, features=EgoFrameFeatures((5, 4, 2)))
     assert list(by_hand.state_dict()) == list(actor.state_dict())
@@ -202,4 +192,4 @@ def test_the_default_flat_actor_draws_what_it_drew_before(name):
     if name == "code":
         torch.manual_seed(0)
         learner = cfg.build(task, ExplorationConfig())
-        assert (_digest(learner.state_dict()["loss"]), torch.rand(1).item()) == (CODE_LEARNER_DIGEST, CODE_LEARNER_NEXT_DRAW)
+        assert (state_digest(learner.state_dict()["loss"]), torch.rand(1).item()) == (CODE_LEARNER_DIGEST, CODE_LEARNER_NEXT_DRAW)

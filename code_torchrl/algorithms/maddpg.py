@@ -9,9 +9,11 @@ from code_torchrl.errors import ConfigError, check
 from code_torchrl.losses import MADDPGLoss
 from code_torchrl.models import (
     ACTOR_ENCODERS,
+    CRITIC_ENCODERS,
     ActorSpec,
     CentralCritic,
     CriticEnsemble,
+    SetCritic,
     StepMarginFeatures,
 )
 
@@ -34,6 +36,10 @@ class MADDPGConfig(OffPolicyConfig):
     # "flat": the actor reads the whole observation as one vector (its weights fix n and m);
     # "set": the sensed objects as a set, the same weights for any swarm (models.SetEncoder)
     actor_encoder: str = "flat"
+    # "flat": the centralised critic's dense branches on the global state, joint observation and
+    # joint action (its weights fix n and m); "set": the agents as a set, the same weights for any
+    # swarm (models.SetCritic; critic_branch is its width, critic_hidden and critic_depth its head's)
+    critic_encoder: str = "flat"
     critic_branch: int = 32  # width of each input branch of the centralised critic (the paper: 32)
     critic_depth: int = 1  # ReLU layers after the branches of the centralised critic (the paper: 1)
     # the critic also sees each UAV's swept safety margins of the step under the joint action
@@ -53,6 +59,11 @@ class MADDPGConfig(OffPolicyConfig):
         check(self.actor_encoder in ACTOR_ENCODERS, "algo.actor_encoder", self.actor_encoder, " | ".join(ACTOR_ENCODERS))
         check(self.actor_encoder != "set" or self.actor_features == "ego", "algo.actor_features", self.actor_features,
               "ego with algo.actor_encoder=set (the set encoder puts each row in the heading frame itself)")
+        check(self.critic_encoder in CRITIC_ENCODERS, "algo.critic_encoder", self.critic_encoder,
+              " | ".join(CRITIC_ENCODERS))
+        check(self.critic_encoder != "set" or self.critic_features == "ego", "algo.critic_features",
+              self.critic_features, "ego with algo.critic_encoder=set (its set encoder puts each row in the heading "
+              "frame itself)")
         check(self.target_noise >= 0, "algo.target_noise", self.target_noise, ">= 0 (0 = no smoothing)")
         check(self.target_noise_clip > 0, "algo.target_noise_clip", self.target_noise_clip, "> 0")
         check(self.critic_depth >= 1, "algo.critic_depth", self.critic_depth, "an int >= 1")
@@ -62,15 +73,19 @@ class MADDPGConfig(OffPolicyConfig):
     def actor_spec(self, task: TaskSpec) -> ActorSpec:
         return dataclasses.replace(super().actor_spec(task), encoder=self.actor_encoder)
 
-    def critic(self, task: TaskSpec) -> CentralCritic | CriticEnsemble:
-        """The joint critic ``f_w(s, o, a)``, or two of them (``twin_critic``)."""
+    def critic(self, task: TaskSpec) -> CentralCritic | SetCritic | CriticEnsemble:
+        """The joint critic ``f_w(s, o, a)`` (``critic_encoder``), or two of them (``twin_critic``)."""
 
         if self.critic_margins and (task.rules is None or not task.state_dim):
             raise ConfigError("algo.critic_margins=true needs the swarm env's rules and global state; "
                               f"this task has rules={task.rules!r}, state_dim={task.state_dim}")
 
-        def one() -> CentralCritic:
+        def one() -> CentralCritic | SetCritic:
             margins = StepMarginFeatures(task.rules, task.n_agents, task.n_obstacles) if self.critic_margins else None
+            if self.critic_encoder == "set":
+                return SetCritic(task.n_agents, task.obs_shape, task.n_obstacles, task.state_dim,
+                                 width=self.critic_branch, hidden_size=self.critic_hidden, depth=self.critic_depth,
+                                 margins=margins)
             return CentralCritic(task.n_agents, task.obs_dim, task.state_dim, branch_size=self.critic_branch,
                                  hidden_size=self.critic_hidden, depth=self.critic_depth,
                                  features=self.critic_input(task), margins=margins)

@@ -10,7 +10,9 @@
 * :mod:`.features` - ego-frame observation features shared by actors and critics, and the
   step margins a centralised critic may see;
 * :mod:`.set_encoder` - the actor input that reads the sensed objects as a set, whatever
-  the swarm's size (``algo.actor_encoder=set``).
+  the swarm's size (``algo.actor_encoder=set``);
+* :mod:`.set_critic` - the centralised critic that reads the agents as a set, whatever the
+  swarm's size (``algo.critic_encoder=set``).
 
 Nothing here depends on the objectives in ``code_torchrl.losses``.
 """
@@ -37,6 +39,7 @@ from .exploration import (
     epsilon_mixed_probs,
     make_policy,
 )
+from .set_critic import CRITIC_ENCODERS, SetCritic
 from .set_encoder import SetEncoder
 from .shield import OneStepShield
 from .features import FEATURES, ClosestApproachFeatures, EgoFrameFeatures, StepMarginFeatures, make_features
@@ -48,6 +51,7 @@ __all__ = [
     "AgentValueCritic",
     "AnnealedEpsilon",
     "BranchCritic",
+    "CRITIC_ENCODERS",
     "ClosestApproachFeatures",
     "CategoricalExploration",
     "CategoricalGRUActor",
@@ -61,6 +65,7 @@ __all__ = [
     "GRUActor",
     "GRUActorNet",
     "OneStepShield",
+    "SetCritic",
     "SetEncoder",
     "ShapleyCritic",
     "StateValueCritic",
