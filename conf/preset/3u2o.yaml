@@ -4,6 +4,8 @@
 # Two gradient updates per collected episode: 3U2O's learner is short of updates at one.
 # The policies fly through the one-step safety shield (models.OneStepShield), in training too;
 # through it, a higher energy weight buys straighter flight without costing arrivals.
+# With reward=min add env.r_energy=0.5: under the minimum over UAVs the weight 2 drives the swarm
+# out of the arena (docs/results.md, "The final configuration").
 defaults:
   - override /env: 3u2o
 
