@@ -170,7 +170,7 @@ def main(argv=None) -> None:
         source = "an untrained 3U2O actor (timing does not depend on the weights)"
 
     sequences, swarm_calls = actor_episodes(actor, args.actor_episodes, args.seed)
-    shield = OneStepShield(make_env(3, 2, 1, args.seed).base_env.rules, 3, 2, buffer=args.shield_buffer).eval()
+    shield = OneStepShield.for_env(make_env(3, 2, 1, args.seed), buffer=args.shield_buffer).eval()
     onboard = OnboardActor(actor).eval()
     h0 = torch.zeros(1, onboard.hidden_size)
     with tempfile.TemporaryDirectory() as tmp:

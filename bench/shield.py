@@ -34,8 +34,7 @@ COLUMNS = ("success_rate", "collision_rate", "energy", "steps")
 
 def _fly(env, policy, cfg, buffer: float | None) -> dict[str, float]:
     if buffer is not None:
-        rules = env.base_env.rules
-        policy = TensorDictSequential(policy, OneStepShield(rules, cfg.env.n_uavs, cfg.env.n_obstacles, buffer=buffer))
+        policy = TensorDictSequential(policy, OneStepShield.for_env(env, buffer=buffer))
     with torch.no_grad():
         return summarise(evaluate(env, policy, cfg.train.eval_seed, cfg.env.max_steps))
 

@@ -138,8 +138,7 @@ def checkpoint_shield(config: dict, buffer: float | None = None) -> OneStepShiel
     ``buffer``: metres beyond the safety distances (default: the run's ``train.shield_buffer``)."""
     cfg = saved_config(config)
     buffer = cfg.train.shield_buffer if buffer is None else buffer
-    rules = make_env(cfg, 1, 0).base_env.rules
-    return OneStepShield(rules, cfg.env.n_uavs, cfg.env.n_obstacles, buffer=float(buffer)).eval()
+    return OneStepShield.for_env(make_env(cfg, 1, 0), buffer=float(buffer)).eval()
 
 
 def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, shield: bool | None = None,

@@ -150,8 +150,7 @@ class Trainer:
                 raise ConfigError(f"train.shield=true needs a continuous actor; algo={cfg.algo.name} picks heading "
                                   "bins (its loss reads the bin it sampled)")
             # the task's distances, not train.safety_margin's widened ones
-            self.learner.shield(OneStepShield(self.val_env.base_env.rules, cfg.env.n_uavs, cfg.env.n_obstacles,
-                                              buffer=cfg.train.shield_buffer))
+            self.learner.shield(OneStepShield.for_env(self.val_env, buffer=cfg.train.shield_buffer))
         self.buffer = None if self.learner.on_policy else EpisodeReplayBuffer(
             cfg.algo.buffer_episodes, cfg.env.max_steps, cfg.algo.batch_episodes, keys=self.learner.loss.in_keys,
             device=cfg.device)

@@ -47,6 +47,13 @@ class OneStepShield(TensorDictModuleBase):
         self.register_buffer("turns", torch.linspace(-1.0, 1.0, candidates))
         self.last_overridden = 0
 
+    @classmethod
+    def for_env(cls, env, buffer: float = 1.0, candidates: int = 21) -> "OneStepShield":
+        """The shield of a swarm env's task (a ``SwarmAvoidanceEnv``, bare or under transforms): its
+        rules and its numbers of UAVs and obstacles."""
+        base = getattr(env, "base_env", env)
+        return cls(base.rules, base.n_uavs, base.n_obstacles, candidates=candidates, buffer=buffer)
+
     def margins(self, observation: torch.Tensor, turns: torch.Tensor) -> torch.Tensor:
         """[*, n, K]: for each UAV and candidate action ``turns`` [*, n, K], the smallest swept distance
         of its coming step to a sensed object minus that object's safety distance (+inf: nothing sensed)."""

@@ -159,7 +159,7 @@ class ActorPolicy(Policy):
     def bind(self, env: Any) -> "Policy":
         super().bind(env)
         if self.shield_buffer is not None:
-            shield = OneStepShield(self.env.rules, self.env.n_uavs, self.env.n_obstacles, buffer=self.shield_buffer)
+            shield = OneStepShield.for_env(self.env, buffer=self.shield_buffer)
             self.module = TensorDictSequential(make_policy(self.actor), shield)
         return self
 
