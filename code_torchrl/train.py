@@ -339,9 +339,11 @@ class Trainer:
                     else:
                         self.buffer.extend(batch)
                         count = self._updates_for(k)
-                        for _ in range(count):
-                            info = self.learner.update(self.buffer.sample())
-                        steps = dict.fromkeys(self.gradient_steps, count)
+                        if count:  # no step this batch: the last step's info is logged again
+                            info, steps = self.learner.update_off_policy(self.buffer.sample, count,
+                                                                         self.gradient_steps["critic"])
+                        else:
+                            steps = dict.fromkeys(self.gradient_steps, 0)
                     self.updates += steps["critic"]
                     for group, count in steps.items():
                         self.gradient_steps[group] += count

@@ -18,7 +18,7 @@ SMALL = [
     "train.episodes=16", "train.num_envs=8", "train.warmup_episodes=8", "train.eval_every=16",
     "train.eval_episodes=4", "train.checkpoint_every=16", "train.progress=false", "env.max_steps=25",
 ]
-COMPARED = ["naive_default", "maddpg", "vdn", "iql", "shapley", "coma"]
+COMPARED = ["naive_default", "maddpg", "matd3", "vdn", "iql", "shapley", "coma"]
 
 
 def make_cfg(run_dir, *overrides: str, small=True):
@@ -33,7 +33,7 @@ def make_cfg(run_dir, *overrides: str, small=True):
 
 
 def test_every_configured_algorithm_is_registered_with_its_own_config():
-    for name in ("code", "naive_default", "maddpg", "vdn", "iql", "shapley", "coma"):
+    for name in ("code", "naive_default", "maddpg", "matd3", "vdn", "iql", "shapley", "coma"):
         cfg = make_cfg(".", f"algo={name}", small=False)
         assert cfg.algo.name == name and OmegaConf.get_type(cfg.algo) is ALGORITHMS[name]
 
@@ -76,7 +76,8 @@ def test_algorithm_trains_without_nan(tmp_path, algo, env, reward):
         assert trainer.buffer is None and summary["updates"] == summary["episodes"]
         assert summary["gradient_steps"] == {"actor": summary["episodes"] // 8, "critic": summary["episodes"]}
     else:
-        assert summary["gradient_steps"] == {"actor": summary["updates"], "critic": summary["updates"]}
+        delay = trainer.learner.policy_delay  # the actor steps on every delay-th critic step (MATD3: 2)
+        assert summary["gradient_steps"] == {"actor": summary["updates"] // delay, "critic": summary["updates"]}
     assert (tmp_path / "checkpoint.pt").is_file()
 
 
@@ -101,5 +102,5 @@ def test_help_lists_the_algorithms_not_their_schemas(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "code_torchrl.train", "--help"], capture_output=True, text=True,
                           cwd=tmp_path, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert "algo: code, coma, ippo, iql, maddpg, mappo, naive_default, shapley, vdn" in proc.stdout
+    assert "algo: code, coma, ippo, iql, maddpg, mappo, matd3, naive_default, shapley, vdn" in proc.stdout
     assert "_schema" not in proc.stdout and "learner: paper, td3" in proc.stdout

@@ -162,17 +162,21 @@ class OffPolicyConfig(AlgoConfig):
     batch_episodes: int = 32
     buffer_episodes: int = 5000
     action_penalty: float = 0.0
+    # TD3's delayed policy update: the actor and the target networks step on every k-th critic step
+    policy_delay: int = 1
 
     def check(self) -> None:
         super().check()
         check(0.0 < self.tau <= 1.0, "algo.tau", self.tau, "(0, 1]")
+        check(isinstance(self.policy_delay, int) and self.policy_delay >= 1, "algo.policy_delay", self.policy_delay,
+              "an int >= 1")
         for key in ("batch_episodes", "buffer_episodes"):
             check(getattr(self, key) > 0, f"algo.{key}", getattr(self, key), "> 0")
 
     def learner(self, actor: GRUActor, exploration: AnnealedEpsilon, loss: LossModule) -> Learner:
-        """Adam on actor and critic, ``SoftUpdate(tau)`` of the target networks once per update."""
+        """Adam on actor and critic, ``SoftUpdate(tau)`` of the target networks with each actor step."""
         return Learner.assemble(actor, exploration, loss, {"actor": self.actor_lr, "critic": self.critic_lr},
-                                self.grad_clip, SoftUpdate(loss, tau=self.tau))
+                                self.grad_clip, SoftUpdate(loss, tau=self.tau), policy_delay=self.policy_delay)
 
 
 AlgoT = TypeVar("AlgoT", bound=type[AlgoConfig])

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,6 +39,7 @@ class Learner:
     on_policy: bool = False
     updates_per_episode: float = 1.0  # on-policy: critic steps per episode of a collected batch
     actor_updates: int = 1  # on-policy: actor steps per collected batch (the batch's last steps)
+    policy_delay: int = 1  # off-policy: the actor and the targets step on every policy_delay-th step (TD3)
 
     @classmethod
     def assemble(
@@ -52,6 +53,7 @@ class Learner:
         on_policy: bool = False,
         updates_per_episode: float = 1.0,
         actor_updates: int = 1,
+        policy_delay: int = 1,
         actor_extra: Sequence[torch.nn.Parameter] = (),
         **fields: Any,
     ) -> Learner:
@@ -77,6 +79,7 @@ class Learner:
             on_policy=on_policy,
             updates_per_episode=updates_per_episode,
             actor_updates=actor_updates,
+            policy_delay=policy_delay,
             **fields,
         )
 
@@ -86,8 +89,9 @@ class Learner:
         self.policy = TensorDictSequential(self.policy, shield)
         self.eval_policy = TensorDictSequential(self.eval_policy, shield)
 
-    def update(self, batch: TensorDictBase, groups: Sequence[str] | None = None) -> dict[str, float]:
-        """One gradient step on ``batch`` and one step of the target updater.
+    def update(self, batch: TensorDictBase, groups: Sequence[str] | None = None,
+               targets: bool = True) -> dict[str, float]:
+        """One gradient step on ``batch`` and, with ``targets``, one step of the target updater.
 
         ``groups`` (default: all) names the parameter groups that step; a subset
         backpropagates only its own terms (:data:`LOSS_TERMS`), e.g. a critic-only pass.
@@ -109,9 +113,26 @@ class Learner:
             info[f"grad_norm_{name}"] = float(torch.nn.utils.clip_grad_norm_(self.parameters[name], self.grad_clip))
         for name in groups:
             self.optimizers[name].step()
-        if self.target_updater is not None:
+        if targets and self.target_updater is not None:
             self.target_updater.step()
         return info
+
+    def update_off_policy(self, sample: Callable[[], TensorDictBase], count: int,
+                          steps_before: int) -> tuple[dict[str, float], dict[str, int]]:
+        """``count`` gradient steps, each on a fresh replayed batch ``sample()``; returns the last
+        step's info and the steps of each group.
+
+        With ``policy_delay`` d (TD3's delayed policy update) the critic steps every time and the
+        actor and the target networks on every d-th critic step of the run, counted from
+        ``steps_before`` (the critic steps already taken, so a resumed run keeps the phase).
+        """
+        info: dict[str, float] = {}
+        actor = 0
+        for j in range(count):
+            with_actor = (steps_before + j + 1) % self.policy_delay == 0
+            info = self.update(sample(), None if with_actor else ("critic",), targets=with_actor)
+            actor += with_actor
+        return info, {"actor": actor, "critic": count}
 
     def update_on_policy(self, batch: TensorDictBase) -> tuple[dict[str, float], dict[str, int]]:
         """The gradient steps on one fresh batch of ``k`` episodes: ``ceil(k * updates_per_episode)``
