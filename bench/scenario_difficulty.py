@@ -33,7 +33,7 @@ import yaml
 from hydra import compose, initialize_config_module
 
 import code_torchrl.conf
-from code_torchrl.config import register_configs
+from code_torchrl.config import natural_key, register_configs
 from code_torchrl.envs import SwarmAvoidanceEnv
 from code_torchrl.models import EpsilonMixExploration
 from code_torchrl.environment import env_kwargs
@@ -51,7 +51,7 @@ def scenario_kwargs(name: str) -> dict[str, Any]:
     try:
         n, m = (int(x) for x in name.lower().split("x"))
     except ValueError:
-        known = ", ".join(sorted(p.stem for p in PRESETS.glob("*.yaml")))
+        known = ", ".join(sorted((p.stem for p in PRESETS.glob("*.yaml")), key=natural_key))
         raise SystemExit(f"scenario_difficulty: scenario {name!r} is invalid; allowed: NxM (e.g. 3x2) or a preset ({known})")
     return {"n_uavs": n, "n_obstacles": m}
 

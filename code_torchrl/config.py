@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from importlib import resources
 from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
@@ -228,7 +229,13 @@ def config_group_options(group: str) -> str:
     """The options of a config group in ``conf/`` (``2u1o, 3u2o, ...``), for the ``--help`` texts;
     the algorithms' schemas, stored beside their YAML files, are left out."""
     names = (p.name.removesuffix(".yaml") for p in resources.files("code_torchrl.conf").joinpath(group).iterdir())
-    return ", ".join(sorted(name for name in names if not name.startswith("_") and name != "__init__.py"))
+    return ", ".join(sorted((name for name in names if not name.startswith("_") and name != "__init__.py"),
+                            key=natural_key))
+
+
+def natural_key(name: str) -> list[int | str]:
+    """Sort key that orders numbers by value: ``2u1o, 3u2o, ..., 16u8o``, not ``16u8o, 2u1o, ...``."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
 
 
 def register_group_options_resolver() -> None:

@@ -136,7 +136,7 @@ def test_help_lists_only_the_groups_code_eval_uses(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     proc = subprocess.run([sys.executable, "-m", "code_torchrl.evaluate", "--help"], capture_output=True, text=True,
                           cwd=tmp_path, env=env)
-    assert proc.returncode == 0 and "env: 2u1o, 3u2o, 5u3o, 8u4o" in proc.stdout
+    assert proc.returncode == 0 and "env: 2u1o, 3u2o, 5u3o, 8u4o, 16u8o" in proc.stdout
     assert "algo:" not in proc.stdout and "experiment:" not in proc.stdout
 
 

@@ -53,3 +53,16 @@ def test_table1_is_the_papers_grid():
     assert len(jobs) == 6 * 2 * 2 * 3
     algos = {o.split("=")[1] for job in jobs for o in job if o.startswith("algo=")}
     assert algos == {"code", "naive_default", "vdn", "coma", "shapley", "iql"}
+
+
+def test_the_comparison_covers_every_registered_algorithm_on_equal_terms():
+    from code_torchrl.algorithms import ALGORITHMS
+    jobs = grid("comparison")
+    algos = {o.split("=")[1] for job in jobs for o in job if o.startswith("algo=")}
+    assert algos == set(ALGORITHMS) and len(jobs) == len(ALGORITHMS) * 2 * 2 * 3
+    with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
+        cfgs = [compose("config", overrides=["+experiment=comparison", f"algo={a}"]) for a in sorted(algos)]
+    for cfg in cfgs:  # one objective, one budget, the shared tuning, no shield, for everyone
+        assert cfg.env.timeout == "terminate" and cfg.env.absorbing_success and not cfg.train.shield
+        assert (cfg.train.episodes, cfg.exploration.anneal_episodes) == (3000, 2000)
+        assert (cfg.algo.grad_clip, cfg.algo.features) == (10.0, "ego")

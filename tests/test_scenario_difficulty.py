@@ -15,7 +15,7 @@ difficulty = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(difficulty)
 
 
-@pytest.mark.parametrize("name", ["2u1o", "3u2o", "5u3o", "8u4o"])
+@pytest.mark.parametrize("name", ["2u1o", "3u2o", "5u3o", "8u4o", "16u8o"])
 def test_presets_match_the_training_config(name):
     register_configs()
     with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
@@ -27,7 +27,7 @@ def test_presets_match_the_training_config(name):
 
 
 def test_unknown_scenario_names_the_allowed_forms():
-    with pytest.raises(SystemExit, match="scenario '9u9' is invalid; allowed: NxM .* or a preset \\(2u1o, 3u2o, 5u3o, 8u4o\\)"):
+    with pytest.raises(SystemExit, match="scenario '9u9' is invalid; allowed: NxM .* or a preset \\(2u1o, 3u2o, 5u3o, 8u4o, 16u8o\\)"):
         difficulty.scenario_kwargs("9u9")
 
 

@@ -198,7 +198,7 @@ def test_best_actor_is_chosen_on_validation_seeds_and_tested_on_held_back_ones(t
         load_actor(str(tmp_path / "checkpoint.pt"), which="first")
 
 
-@pytest.mark.parametrize("preset", ["5u3o", "8u4o"])
+@pytest.mark.parametrize("preset", ["5u3o", "8u4o", "16u8o"])
 def test_larger_swarm_presets_train(tmp_path, preset):
     summary = train(make_cfg(tmp_path, f"env={preset}", "train.episodes=8", "train.warmup_episodes=4",
                              "train.eval_every=8", "train.num_envs=4", "train.eval_episodes=4"))
