@@ -56,7 +56,7 @@ from torch.func import functional_call, grad, vmap
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling bench, also when loaded by path
 from critic_calibration import CENTRAL_CRITIC_ALGOS, fly, require_central_critic  # noqa: E402
 
-from code_torchrl.buffer import EpisodeReplayBuffer  # noqa: E402
+from code_torchrl.buffer import load_replay_buffer  # noqa: E402
 from code_torchrl.checkpoint import load_checkpoint  # noqa: E402
 from code_torchrl.losses.ops import coalition_counterfactuals, default_action_variants, uniform_action_sampler  # noqa: E402
 from code_torchrl.models import CategoricalGRUActor  # noqa: E402
@@ -283,11 +283,9 @@ def episode_data(learner, cfg, state: dict[str, Any], checkpoint: str, episodes:
     name = state.get("buffer_file", LEGACY_BUFFER)
     path = Path(checkpoint).parent / name if name else None
     if not rollout and path is not None and path.is_file():
-        saved = load_checkpoint(path)["buffer"]
-        capacity = saved["filled"] if saved.get("format") == 2 else cfg.algo.buffer_episodes
-        buffer = EpisodeReplayBuffer(max(capacity, 1), cfg.env.max_steps, 1, keys=loss.in_keys)
-        buffer.load_state_dict(saved)
-        return buffer.buffer.storage[: len(buffer)], f"the replay buffer {path.name}, {len(buffer)} episodes"
+        buffer = load_replay_buffer(load_checkpoint(path)["buffer"], cfg.env.max_steps, loss.in_keys,
+                                    cfg.algo.buffer_episodes)
+        return buffer.episodes(), f"the replay buffer {path.name}, {len(buffer)} episodes"
     td, _, valid, _ = fly(learner, cfg, episodes, episode_seed)
     td = td.select(*loss.in_keys, strict=False)
     td.set(loss.tensor_keys.mask, valid)  # each row's first episode only

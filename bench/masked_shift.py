@@ -27,7 +27,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from code_torchrl.buffer import MASK_KEY, EpisodeReplayBuffer
+from code_torchrl.buffer import MASK_KEY, load_replay_buffer
 from code_torchrl.checkpoint import load_checkpoint
 from code_torchrl.environment import make_env
 from code_torchrl.losses import BASELINES, MADDPGLoss, MaskedShift, masked_shift
@@ -38,11 +38,10 @@ ALGOS = ("code", "naive_default", "maddpg")  # the learners whose critic takes m
 
 def _buffer_steps(path: Path, loss: MADDPGLoss, cfg) -> TensorDictBase | None:
     """The valid transitions ``[M]`` of the replay buffer saved at ``path`` (``None`` if empty)."""
-    buffer = EpisodeReplayBuffer(cfg.algo.buffer_episodes, cfg.env.max_steps, cfg.algo.batch_episodes, loss.in_keys)
-    buffer.load_state_dict(load_checkpoint(path)["buffer"])
+    buffer = load_replay_buffer(load_checkpoint(path)["buffer"], cfg.env.max_steps, loss.in_keys, cfg.algo.buffer_episodes)
     if not len(buffer):
         return None
-    rows = buffer.buffer.storage[: len(buffer)]
+    rows = buffer.episodes()
     return rows[rows.get(MASK_KEY)]
 
 

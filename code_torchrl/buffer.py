@@ -57,6 +57,10 @@ class EpisodeReplayBuffer:
     def sample(self) -> TensorDictBase:
         return self.buffer.sample()
 
+    def episodes(self) -> TensorDictBase:
+        """Every held episode, ``[len(self), horizon]`` padded rows in storage order."""
+        return self.buffer.storage[: len(self.buffer)]
+
     def state_dict(self) -> dict:
         """The filled rows only (not the whole preallocated storage) and the write cursor.
 
@@ -75,3 +79,153 @@ class EpisodeReplayBuffer:
             rows = TensorDict(state["rows"], batch_size=[state["filled"], self.horizon])
             self.buffer.extend(rows.select(*self.keys, strict=False))  # earlier buffers kept keys no loss reads
         self.buffer._writer.load_state_dict(state["writer"])
+
+
+class StepReplayBuffer:
+    """Whole episodes stored step by step, unpadded, in a storage sized in steps.
+
+    Same interface as :class:`EpisodeReplayBuffer` (its length counts episodes), but only an
+    episode's valid steps take memory: at 8U4O, where exploratory episodes last 3-5 of the 100
+    steps of the horizon, the same memory holds 20-30 times as many episodes. A sample is a
+    ``[E, T]`` batch padded to its longest episode (``T`` <= horizon), masked by
+    ``("collector", "mask")``, with zeros after each episode's end as the collector pads.
+
+    TorchRL's ``SliceSampler`` samples slices of stored trajectories, not whole episodes
+    padded into a batch, and its storage may cut the oldest episode in two when it wraps; so
+    the episode table is kept here: each episode occupies one contiguous range, an episode that
+    does not fit before the end of the storage starts again at 0, and the episodes it
+    overwrites (oldest first) leave the table.
+    """
+
+    def __init__(
+        self,
+        capacity_steps: int,
+        horizon: int,
+        batch_episodes: int,
+        keys: Iterable[NestedKey],
+        device: torch.device | str = "cpu",
+    ) -> None:
+        if capacity_steps < horizon:
+            raise ValueError(f"algo.buffer_steps={capacity_steps} is invalid; allowed: 0 (size in episodes) or "
+                             f">= the horizon env.max_steps={horizon}, so that any episode fits")
+        self.capacity, self.horizon, self.batch_episodes = capacity_steps, horizon, batch_episodes
+        self.keys = [key for key in keys if key != MASK_KEY]
+        self.storage = LazyTensorStorage(capacity_steps, device=device, ndim=1)
+        # the episode table, a ring of (first step, length) in write order; head = the oldest
+        self.starts = torch.zeros(capacity_steps, dtype=torch.long)
+        self.lengths = torch.zeros(capacity_steps, dtype=torch.long)
+        self.head = self.count = self.cursor = 0
+
+    def __len__(self) -> int:
+        return self.count
+
+    @property
+    def steps(self) -> int:
+        """Valid steps held."""
+        return int(self.lengths[self._slots()].sum())
+
+    def _slots(self) -> torch.Tensor:
+        return (self.head + torch.arange(self.count)) % self.capacity
+
+    def _drop_oldest(self) -> None:
+        self.head = (self.head + 1) % self.capacity
+        self.count -= 1
+
+    def _add(self, episode: TensorDictBase) -> None:
+        length = episode.shape[0]
+        if self.cursor + length > self.capacity:
+            # start again at 0; what lies beyond the cursor is the previous lap's oldest episodes
+            while self.count and int(self.starts[self.head]) >= self.cursor:
+                self._drop_oldest()
+            self.cursor = 0
+        end = self.cursor + length
+        while self.count and self.cursor <= int(self.starts[self.head]) < end:
+            self._drop_oldest()
+        self.storage.set(torch.arange(self.cursor, end), episode)
+        slot = (self.head + self.count) % self.capacity
+        self.starts[slot], self.lengths[slot] = self.cursor, length
+        self.count += 1
+        self.cursor = end
+
+    def extend(self, episodes: TensorDictBase) -> None:
+        """Add ``[k, t]`` padded episodes from the collector; only their valid steps are stored."""
+        if episodes.shape[1] > self.horizon:
+            raise ValueError(f"episode length {episodes.shape[1]} exceeds the buffer horizon {self.horizon}")
+        lengths = episodes.get(MASK_KEY).sum(1).tolist()
+        data = episodes.select(*self.keys, strict=False)
+        for row, length in enumerate(lengths):
+            self._add(data[row, :length])
+
+    def sample(self) -> TensorDictBase:
+        """``batch_episodes`` episodes drawn uniformly, padded to the longest of them."""
+        if not self.count:
+            raise RuntimeError("StepReplayBuffer.sample: the buffer is empty")
+        return self._padded((self.head + torch.randint(0, self.count, (self.batch_episodes,))) % self.capacity)
+
+    def episodes(self) -> TensorDictBase:
+        """Every held episode, oldest first, padded to the longest of them."""
+        return self._padded(self._slots())
+
+    def _padded(self, pick: torch.Tensor) -> TensorDictBase:
+        start, length = self.starts[pick], self.lengths[pick]
+        steps = torch.arange(int(length.max()))
+        mask = steps < length[:, None]  # [E, T]
+        index = start[:, None] + torch.minimum(steps, length[:, None] - 1)
+        batch = self.storage.get(index.reshape(-1)).reshape(index.shape)
+
+        def pad_with_zeros(x: torch.Tensor) -> torch.Tensor:
+            keep = mask.reshape(*mask.shape, *([1] * (x.ndim - 2)))
+            return torch.where(keep, x, torch.zeros((), dtype=x.dtype, device=x.device))
+
+        batch = batch.apply(pad_with_zeros)
+        batch.set(MASK_KEY, mask.to(batch.device))
+        return batch
+
+    def state_dict(self) -> dict:
+        """The held episodes' steps (not the whole storage), the episode table and the cursor."""
+        slots = self._slots()
+        if self.count:
+            index = torch.cat([torch.arange(s, s + n) for s, n in zip(self.starts[slots].tolist(),
+                                                                     self.lengths[slots].tolist())])
+            rows = self.storage.get(index).clone().to_dict()
+        else:
+            rows = {}
+        return {"format": "steps-1", "rows": rows, "starts": self.starts[slots].clone(),
+                "lengths": self.lengths[slots].clone(), "cursor": self.cursor, "capacity": self.capacity}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict`'s episodes at the same positions, so sampling continues as it would have."""
+        if state.get("format") != "steps-1" or state["capacity"] != self.capacity:
+            raise ValueError(f"the saved replay buffer (format {state.get('format')!r}, capacity "
+                             f"{state.get('capacity')}) is not a step buffer of algo.buffer_steps={self.capacity}")
+        starts, lengths = state["starts"], state["lengths"]
+        count = starts.numel()
+        if count:
+            rows = TensorDict(state["rows"], batch_size=[int(lengths.sum())])
+            index = torch.cat([torch.arange(s, s + n) for s, n in zip(starts.tolist(), lengths.tolist())])
+            self.storage.set(index, rows.select(*self.keys, strict=False))
+        self.head, self.count, self.cursor = 0, count, state["cursor"]
+        self.starts[:count], self.lengths[:count] = starts, lengths
+
+
+ReplayBufferT = EpisodeReplayBuffer | StepReplayBuffer
+
+
+def make_replay_buffer(capacity_episodes: int, capacity_steps: int, horizon: int, batch_episodes: int,
+                       keys: Iterable[NestedKey], device: torch.device | str = "cpu") -> ReplayBufferT:
+    """The buffer of ``algo.buffer_steps`` (> 0: :class:`StepReplayBuffer`) or else of ``algo.buffer_episodes``."""
+    if capacity_steps:
+        return StepReplayBuffer(capacity_steps, horizon, batch_episodes, keys, device)
+    return EpisodeReplayBuffer(capacity_episodes, horizon, batch_episodes, keys, device)
+
+
+def load_replay_buffer(saved: dict, horizon: int, keys: Iterable[NestedKey], capacity_episodes: int) -> ReplayBufferT:
+    """A saved buffer (``state_dict``) rebuilt at its own size, for the tools that read what a run replayed;
+    ``capacity_episodes`` sizes the oldest episode buffers, which did not save how full they were."""
+    if saved.get("format") == "steps-1":
+        buffer: ReplayBufferT = StepReplayBuffer(saved["capacity"], horizon, 1, keys)
+    else:
+        buffer = EpisodeReplayBuffer(max(saved["filled"] if saved.get("format") == 2 else capacity_episodes, 1),
+                                     horizon, 1, keys)
+    buffer.load_state_dict(saved)
+    return buffer

@@ -6,9 +6,10 @@
     code-train train.resume=true                 # continue the run in the same folder
 
 Data path: a ``Collector`` over the batched ``SwarmAvoidanceEnv`` yields complete
-episodes (``trajs_per_batch``) → ``EpisodeReplayBuffer`` (one padded episode per row) →
-batches of episodes → the algorithm's loss → Adam → target update (on-policy learners,
-COMA, MAPPO and IPPO, skip the buffer and update on each collected batch); per-episode metrics, losses,
+episodes (``trajs_per_batch``) → ``EpisodeReplayBuffer`` (one padded episode per row;
+``StepReplayBuffer`` with ``algo.buffer_steps``) → batches of episodes → the algorithm's loss →
+Adam → target update (on-policy learners, COMA, MAPPO and IPPO, skip the buffer and update on each
+collected batch); per-episode metrics, losses,
 ε and the gradient steps of actor and critic go to TensorBoard, checkpoints and a JSON
 summary to the run folder.
 """
@@ -38,7 +39,7 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from code_torchrl.algorithms import ExplorationConfig, Learner, TaskSpec, algo_config
-from code_torchrl.buffer import MASK_KEY, EpisodeReplayBuffer
+from code_torchrl.buffer import MASK_KEY, make_replay_buffer
 from code_torchrl.checkpoint import load_checkpoint, save_checkpoint, save_json
 from code_torchrl.config import ConfigError, composition_error, register_configs, validate
 from code_torchrl.environment import make_env
@@ -151,9 +152,9 @@ class Trainer:
                                   "bins (its loss reads the bin it sampled)")
             # the task's distances, not train.safety_margin's widened ones
             self.learner.shield(OneStepShield.for_env(self.val_env, buffer=cfg.train.shield_buffer))
-        self.buffer = None if self.learner.on_policy else EpisodeReplayBuffer(
-            cfg.algo.buffer_episodes, cfg.env.max_steps, cfg.algo.batch_episodes, keys=self.learner.loss.in_keys,
-            device=cfg.device)
+        self.buffer = None if self.learner.on_policy else make_replay_buffer(
+            cfg.algo.buffer_episodes, cfg.algo.buffer_steps, cfg.env.max_steps, cfg.algo.batch_episodes,
+            keys=self.learner.loss.in_keys, device=cfg.device)
         self.episodes = 0
         self.updates = 0
         self.gradient_steps = {"actor": 0, "critic": 0}  # optimiser steps of each parameter group

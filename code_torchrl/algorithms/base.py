@@ -161,6 +161,9 @@ class OffPolicyConfig(AlgoConfig):
     tau: float = 0.01
     batch_episodes: int = 32
     buffer_episodes: int = 5000
+    # > 0: the buffer holds the most recent whole episodes up to this many steps, unpadded
+    # (code_torchrl.buffer.StepReplayBuffer), instead of buffer_episodes rows padded to the horizon
+    buffer_steps: int = 0
     action_penalty: float = 0.0
     # TD3's delayed policy update: the actor and the target networks step on every k-th critic step
     policy_delay: int = 1
@@ -172,6 +175,7 @@ class OffPolicyConfig(AlgoConfig):
               "an int >= 1")
         for key in ("batch_episodes", "buffer_episodes"):
             check(getattr(self, key) > 0, f"algo.{key}", getattr(self, key), "> 0")
+        check(self.buffer_steps >= 0, "algo.buffer_steps", self.buffer_steps, ">= 0 (0 = size in episodes)")
 
     def learner(self, actor: GRUActor, exploration: AnnealedEpsilon, loss: LossModule) -> Learner:
         """Adam on actor and critic, ``SoftUpdate(tau)`` of the target networks with each actor step."""
