@@ -12,13 +12,14 @@ UAV–obstacle or UAV–UAV pair closer than the safety distance on the swept mo
 every target, leave the arena (a termination under ``leave_arena="terminate"``) or are
 truncated, plus the mean episode length and minimum distances.
 A scenario is ``NxM`` (the environment class's defaults, ``docs/environment.md``) or the
-name of a preset in ``conf/env/`` (``2u1o``, ``3u2o``, ``5u3o``, ``8u4o``: the values
+name of a preset in ``conf/env/`` (``2u1o`` … ``16u8o``: the values
 ``code-train env=NAME`` uses, composed by Hydra); ``--env KEY=VALUE`` changes an environment argument.
 
     python bench/scenario_difficulty.py                          # straight flight on 1x1, 2x1, 3x2, 5x3
     python bench/scenario_difficulty.py --scenarios 3x2 2x0 --episodes 1024
     python bench/scenario_difficulty.py --policy explore --scenarios 2u1o 3u2o 5u3o 8u4o --episodes 512
     python bench/scenario_difficulty.py --policy explore --scenarios 8u4o --env formation_spacing=40
+    python bench/scenario_difficulty.py --policy explore --shield --scenarios 2u1o 3u2o 5u3o 8u4o 16u8o --episodes 512
 """
 from __future__ import annotations
 
@@ -35,7 +36,7 @@ from hydra import compose, initialize_config_module
 import code_torchrl.conf
 from code_torchrl.config import natural_key, register_configs
 from code_torchrl.envs import SwarmAvoidanceEnv
-from code_torchrl.models import EpsilonMixExploration
+from code_torchrl.models import EpsilonMixExploration, OneStepShield
 from code_torchrl.environment import env_kwargs
 
 PRESETS = Path(code_torchrl.conf.__file__).parent / "env"
@@ -64,8 +65,11 @@ def env_override(text: str) -> tuple[str, Any]:
 
 
 def first_episode_metrics(episodes: int, seed: int, policy: str = "straight", noise_std: float = 0.5,
-                          **scenario: Any) -> dict[str, float]:
+                          shield_buffer: float | None = None, **scenario: Any) -> dict[str, float]:
+    """``shield_buffer``: the policy's actions pass the one-step shield with that buffer, as in a
+    ``train.shield=true`` run (``None``: no shield)."""
     env = SwarmAvoidanceEnv(batch_size=episodes, seed=seed, **scenario)
+    shield = None if shield_buffer is None else OneStepShield.for_env(env, buffer=shield_buffer)
     # the training's exploration module at eps = 1 on a zero actor output: pure N(0, noise_std), clipped
     explore = EpsilonMixExploration(eps_init=1.0, eps_end=1.0, noise_std=noise_std)
     if policy == "explore":
@@ -79,6 +83,8 @@ def first_episode_metrics(episodes: int, seed: int, policy: str = "straight", no
         else:
             td["agents", "loc"] = torch.zeros(episodes, env.n_uavs, 1)
             td = explore(td)
+        if shield is not None:
+            td = shield(td)
         td = env.step(td)
         nxt = td["next"]
         done = nxt["done"].squeeze(-1) & ~finished
@@ -114,12 +120,17 @@ def main() -> None:
     parser.add_argument("--noise-std", type=float, default=0.5, help="explore: the exploration noise (exploration.noise_std)")
     parser.add_argument("--env", type=env_override, action="append", default=[], metavar="KEY=VALUE",
                         help="an environment argument for every scenario, e.g. formation_spacing=40")
+    parser.add_argument("--shield", action="store_true", help="the actions pass the one-step shield (train.shield=true)")
+    parser.add_argument("--shield-buffer", type=float, default=1.0, help="with --shield: metres kept beyond the "
+                        "safety distances (train.shield_buffer)")
     parser.add_argument("--episodes", type=int, default=4096)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     if not args.noise_std > 0:
         parser.error(f"--noise-std={args.noise_std} is invalid; allowed: a number > 0")
+    if not args.shield_buffer >= 0:
+        parser.error(f"--shield-buffer={args.shield_buffer} is invalid; allowed: metres >= 0")
     allowed = set(inspect.signature(SwarmAvoidanceEnv.__init__).parameters) - {"self", "batch_size", "seed", "device"}
     for key, _ in args.env:
         if key not in allowed:
@@ -129,13 +140,16 @@ def main() -> None:
     what = ("straight flight (path following, no avoidance)" if args.policy == "straight"
             else f"pure exploration (N(0, {args.noise_std}) heading changes)")
     extra = "".join(f", {k}={v}" for k, v in args.env)
+    if args.shield:
+        extra += f", through the one-step shield (buffer {args.shield_buffer} m)"
     print(f"{what}, {args.episodes} episodes per scenario, seed {args.seed}{extra}\n")
     print("| scenario | collide | reach all targets | left the arena (terminated) | truncated | mean steps | mean min dist UAV–obstacle (m) | mean min dist UAV–UAV (m) |")
     print("|---|---|---|---|---|---|---|---|")
     t0 = time.perf_counter()
     for kwargs in scenarios:
         try:
-            r = first_episode_metrics(args.episodes, args.seed, args.policy, args.noise_std, **kwargs)
+            r = first_episode_metrics(args.episodes, args.seed, args.policy, args.noise_std,
+                                      args.shield_buffer if args.shield else None, **kwargs)
         except ValueError as err:  # an out-of-range value, named by the environment
             raise SystemExit(f"scenario_difficulty: {err}")
         fmt = lambda v: "–" if v != v else f"{v:.1f}"  # noqa: E731

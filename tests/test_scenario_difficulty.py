@@ -37,3 +37,10 @@ def test_exploration_episodes_shorten_as_the_swarm_grows():
     assert steps["8u4o"] < 5 < steps["2u1o"]
     straight = difficulty.first_episode_metrics(128, 0, "straight", **difficulty.scenario_kwargs("2x1"))
     assert straight["collision"] > 0.8
+
+
+def test_the_shield_lengthens_exploratory_episodes_of_a_large_swarm():
+    kwargs = difficulty.scenario_kwargs("8u4o")
+    bare = difficulty.first_episode_metrics(64, 0, "explore", 0.5, **kwargs)
+    shielded = difficulty.first_episode_metrics(64, 0, "explore", 0.5, 1.0, **kwargs)
+    assert shielded["steps"] > 2 * bare["steps"] and shielded["collision"] < bare["collision"]
