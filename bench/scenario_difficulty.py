@@ -10,7 +10,8 @@ For each scenario the script runs ``--episodes`` seeded episodes in one batch an
 reports, from each environment's first finished episode, the fraction that collide (any
 UAV–obstacle or UAV–UAV pair closer than the safety distance on the swept motion), reach
 every target, leave the arena (a termination under ``leave_arena="terminate"``) or are
-truncated, plus the mean episode length and minimum distances.
+truncated, plus the mean episode length, minimum distances and the team reward the episode
+collected (in all and per step: what the critic first learns the task is worth).
 A scenario is ``NxM`` (the environment class's defaults, ``docs/environment.md``) or the
 name of a preset in ``conf/env/`` (``2u1o`` … ``16u8o``: the values
 ``code-train env=NAME`` uses, composed by Hydra); ``--env KEY=VALUE`` changes an environment argument.
@@ -20,6 +21,7 @@ name of a preset in ``conf/env/`` (``2u1o`` … ``16u8o``: the values
     python bench/scenario_difficulty.py --policy explore --scenarios 2u1o 3u2o 5u3o 8u4o --episodes 512
     python bench/scenario_difficulty.py --policy explore --scenarios 8u4o --env formation_spacing=40
     python bench/scenario_difficulty.py --policy explore --shield --scenarios 2u1o 3u2o 5u3o 8u4o 16u8o --episodes 512
+    python bench/scenario_difficulty.py --policy explore --shield --scenarios 3u2o --env reward=min --env r_energy=2
 """
 from __future__ import annotations
 
@@ -88,7 +90,7 @@ def first_episode_metrics(episodes: int, seed: int, policy: str = "straight", no
         td = env.step(td)
         nxt = td["next"]
         done = nxt["done"].squeeze(-1) & ~finished
-        for key in ("collision", "success", "min_dist_u2o", "min_dist_u2u", "steps"):
+        for key in ("collision", "success", "min_dist_u2o", "min_dist_u2u", "steps", "episode_reward"):
             val = nxt["metrics", key]
             result[key] = torch.where(done, val, result.get(key, torch.zeros_like(val)))
         trunc = nxt["truncated"].squeeze(-1)
@@ -107,6 +109,8 @@ def first_episode_metrics(episodes: int, seed: int, policy: str = "straight", no
         "success": result["success"].float().mean().item(),
         "truncated": result["truncated"].float().mean().item(),
         "steps": result["steps"].float().mean().item(),
+        "episode_reward": result["episode_reward"].mean().item(),
+        "reward_per_step": (result["episode_reward"] / result["steps"].clamp_min(1)).mean().item(),
         "min_dist_u2o": result["min_dist_u2o"].mean().item() if env.n_obstacles else float("nan"),
         "min_dist_u2u": result["min_dist_u2u"].mean().item() if env.n_uavs > 1 else float("nan"),
     }
@@ -143,8 +147,8 @@ def main() -> None:
     if args.shield:
         extra += f", through the one-step shield (buffer {args.shield_buffer} m)"
     print(f"{what}, {args.episodes} episodes per scenario, seed {args.seed}{extra}\n")
-    print("| scenario | collide | reach all targets | left the arena (terminated) | truncated | mean steps | mean min dist UAV–obstacle (m) | mean min dist UAV–UAV (m) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| scenario | collide | reach all targets | left the arena (terminated) | truncated | mean steps | mean min dist UAV–obstacle (m) | mean min dist UAV–UAV (m) | episode reward | reward per step |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     t0 = time.perf_counter()
     for kwargs in scenarios:
         try:
@@ -155,7 +159,7 @@ def main() -> None:
         fmt = lambda v: "–" if v != v else f"{v:.1f}"  # noqa: E731
         label = f"{kwargs['n_uavs']}U{kwargs['n_obstacles']}O"
         print(f"| {label} | {r['collision']:.1%} | {r['success']:.1%} | {r['left']:.1%} | {r['truncated']:.1%} | {r['steps']:.1f} | "
-              f"{fmt(r['min_dist_u2o'])} | {fmt(r['min_dist_u2u'])} |")
+              f"{fmt(r['min_dist_u2o'])} | {fmt(r['min_dist_u2u'])} | {r['episode_reward']:.2f} | {r['reward_per_step']:.2f} |")
     print(f"\n({time.perf_counter() - t0:.1f} s)")
 
 

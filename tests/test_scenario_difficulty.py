@@ -44,3 +44,15 @@ def test_the_shield_lengthens_exploratory_episodes_of_a_large_swarm():
     bare = difficulty.first_episode_metrics(64, 0, "explore", 0.5, **kwargs)
     shielded = difficulty.first_episode_metrics(64, 0, "explore", 0.5, 1.0, **kwargs)
     assert shielded["steps"] > 2 * bare["steps"] and shielded["collision"] < bare["collision"]
+
+
+def test_the_reward_of_exploration_falls_with_the_minimum_over_uavs_and_the_energy_weight():
+    kwargs = difficulty.scenario_kwargs("3u2o")
+    per_step = {(mode, w): difficulty.first_episode_metrics(64, 0, "explore", 0.5, None, **{**kwargs, "reward": mode,
+                                                                                             "r_energy": w})
+                for mode in ("ave", "min") for w in (0.5, 2.0)}
+    for w in (0.5, 2.0):
+        assert per_step["min", w]["reward_per_step"] < per_step["ave", w]["reward_per_step"]
+    for mode in ("ave", "min"):
+        low, high = per_step[mode, 0.5], per_step[mode, 2.0]
+        assert high["reward_per_step"] < low["reward_per_step"] and high["steps"] == low["steps"]
