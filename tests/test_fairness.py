@@ -18,7 +18,7 @@ from torch import nn
 from code_torchrl.algorithms import ALGORITHMS, AlgoConfig, ExplorationConfig, TaskSpec, algo_config
 from code_torchrl.config import config_diff, register_configs
 from code_torchrl.environment import make_env
-from code_torchrl.models import FEATURES, BranchCritic
+from code_torchrl.models import FEATURES, BranchCritic, SetCritic, SetEncoder
 
 from _bench import load_bench
 
@@ -45,7 +45,7 @@ def build(name: str, task: TaskSpec, *overrides: str):
 
 def critics(learner) -> list[nn.Module]:
     """Every critic network of the learner's loss (the members of twin critics)."""
-    found = [m for m in learner.loss.value_network.modules() if isinstance(m, BranchCritic)]
+    found = [m for m in learner.loss.value_network.modules() if isinstance(m, (BranchCritic, SetCritic))]
     return found or [learner.loss.value_network]
 
 
@@ -68,6 +68,19 @@ def test_the_actor_and_every_critic_read_the_same_features(name, features, task)
         assert hasattr(critic, "features"), (f"algo={name}: {type(critic).__name__} has no `features`; build it with "
                                              "features=self.critic_input(task)")
         assert feature_config(critic.features) == expected, f"algo={name}: {type(critic).__name__}"
+
+
+SET_NAMES = [name for name in NAMES if {"actor_encoder", "critic_encoder"} <= {f.name for f in dataclasses.fields(ALGORITHMS[name])}]
+
+
+@pytest.mark.parametrize("name", SET_NAMES)
+def test_set_encoders_read_the_rows_the_same_way_in_the_actor_and_every_critic(name, task):
+    _, learner = build(name, task, "algo.actor_encoder=set", "algo.critic_encoder=set")
+    assert isinstance(learner.actor.features, SetEncoder)
+    found = critics(learner)
+    assert found and all(isinstance(c, SetCritic) for c in found), f"algo={name}: {[type(c).__name__ for c in found]}"
+    for critic in found:
+        assert feature_config(critic.features) == feature_config(learner.actor.features), f"algo={name}"
 
 
 @pytest.mark.parametrize("name", NAMES)
