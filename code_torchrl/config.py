@@ -96,6 +96,9 @@ class TrainConfig:
     # action is replaced when its next step would come within the safety distance + shield_buffer
     shield: bool = False
     shield_buffer: float = 1.0  # metres
+    # a code-train checkpoint whose networks (actor, critics, targets, as its run ended) start this
+    # run, with fresh optimisers and an empty replay buffer: a curriculum stage, a fine-tuning
+    init_from: str = ""
 
 
 @dataclass

@@ -46,6 +46,7 @@ from code_torchrl.environment import make_env
 from code_torchrl.evaluation import evaluate, summarise
 from code_torchrl.models import CategoricalGRUActor, OneStepShield
 from code_torchrl.runfolder import CHECKPOINT, LEGACY_BUFFER, SUMMARY, RunFolder, buffer_name, remove_if_empty
+from code_torchrl.trained_actor import load_networks
 
 EPISODE_SCALARS = ("episode_reward", "success", "collision", "min_dist_u2o", "min_dist_u2u", "energy", "steps")
 TIMERS = ("collection_s", "update_s", "evaluation_s")
@@ -168,6 +169,8 @@ class Trainer:
         self.best: dict[str, Any] = {"score": None, "episode": -1, "actor": None}
         if cfg.train.resume and folder.checkpoint is not None:
             self._load(folder.checkpoint)
+        elif cfg.train.init_from:  # a new run that starts from another run's networks
+            load_networks(self.learner, cfg.train.init_from, cfg.algo.name)
         folder.commit(cfg)  # the first write
         # TorchRL's loggers: run_dir/tensorboard/ (events) or run_dir/csv/scalars/<tag>.csv
         self.logger = get_logger(cfg.logger, logger_name=str(self.run_dir), experiment_name=cfg.logger)

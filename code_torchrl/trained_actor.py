@@ -15,9 +15,10 @@ from code_torchrl.algorithms import Learner, TaskSpec, algo_config, build_learne
 from code_torchrl.checkpoint import load_checkpoint
 from code_torchrl.config import saved_config
 from code_torchrl.environment import make_env
-from code_torchrl.models import ActorSpec, GRUActor, build_actor
+from code_torchrl.errors import ConfigError
+from code_torchrl.models import ActorSpec, GRUActor, build_actor, upgrade_central_critic_keys
 
-__all__ = ["actor_spec", "actor_weights", "load_actor", "load_learner"]
+__all__ = ["actor_spec", "actor_weights", "load_actor", "load_learner", "load_networks"]
 
 WHICH = ("best", "last")
 _ACTOR_PARAMS = "actor_network_params."  # the loss's functional copy of the actor (TorchRL's convert_to_functional)
@@ -77,3 +78,38 @@ def load_learner(checkpoint_path: str | os.PathLike, device: str = "cpu") -> tup
     learner = build_learner(cfg, make_env(cfg, 1, 0))
     learner.load_state_dict(state["learner"])
     return learner, cfg, state
+
+
+#: the loss's state entries that are networks (TorchRL's functional copies and their targets);
+#: the rest are counters and schedules that belong to the run, not to what it learned
+_NETWORK_PREFIXES = ("actor_network_params.", "target_actor_network_params.", "value_network_params.",
+                     "target_value_network_params.")
+
+
+def load_networks(learner: Learner, checkpoint_path: str | os.PathLike, algo: str,
+                  config_key: str = "train.init_from") -> None:
+    """Start ``learner`` (of algorithm ``algo``) from a checkpoint's networks as its run ended: the
+    actor, the critics and their targets, not its optimisers, counters or replay buffer (a
+    curriculum stage, a fine-tuning).
+
+    Set encoders (``algo.actor_encoder=set``, ``algo.critic_encoder=set``) carry over to another
+    swarm size; a flat network fixes its size, and a mismatch is a one-line ``ConfigError``.
+    """
+    path = os.fspath(checkpoint_path)
+    if not os.path.isfile(path):
+        raise ConfigError(f"{config_key}={path!r} is invalid; allowed: a code-train checkpoint file (checkpoint.pt)")
+    state = load_checkpoint(path, map_location="cpu")
+    saved_cfg = saved_config(state["config"])
+    if saved_cfg.algo.name != algo:
+        raise ConfigError(f"{config_key}={path!r} is invalid here: its networks are algo={saved_cfg.algo.name}'s, "
+                          f"this run trains algo={algo}")
+    own = learner.loss.state_dict()
+    saved = {k: v for k, v in upgrade_central_critic_keys(state["learner"]["loss"]).items()
+             if k.startswith(_NETWORK_PREFIXES)}
+    wanted = {k for k in own if k.startswith(_NETWORK_PREFIXES)}
+    if set(saved) != wanted or any(own[k].shape != saved[k].shape for k in wanted):
+        encoders = ", ".join(f"algo.{key}={saved_cfg.algo.get(key, 'flat')}" for key in ("actor_encoder", "critic_encoder"))
+        raise ConfigError(f"{config_key}={path!r} is invalid here: its networks ({encoders}, "
+                          f"{saved_cfg.env.n_uavs}U{saved_cfg.env.n_obstacles}O) do not fit this run's; flat encoders "
+                          "fix the swarm size, algo.actor_encoder=set and algo.critic_encoder=set carry over")
+    learner.loss.load_state_dict({**own, **saved})
