@@ -218,9 +218,18 @@ def config_diff(saved: Any, requested: Any) -> list[str]:
             for key in sorted(set(a) | set(b)) if a.get(key, missing) != b.get(key, missing)]
 
 
+# Keys added after the hash had named multirun folders, each at the value that behaves as the
+# code did before it existed: at that value a key stays out of the hash, so rerunning a sweep
+# made before it finds its finished runs. A key added later goes here with its neutral value.
+HASH_NEUTRAL: dict[str, Any] = {"algo.policy_delay": 1, "algo.buffer_steps": 0, "train.init_from": ""}
+
+
 def config_hash(cfg: Any) -> str:
-    """Eight hex digits naming ``comparable(cfg)``: the same for the same run, whatever the budget."""
-    text = json.dumps(comparable(cfg), sort_keys=True, default=str)
+    """Eight hex digits naming ``comparable(cfg)``: the same for the same run, whatever the budget
+    and whatever keys were added since at their neutral value (``HASH_NEUTRAL``)."""
+    flat = {key: value for key, value in comparable(cfg).items()
+            if not (key in HASH_NEUTRAL and value == HASH_NEUTRAL[key])}
+    text = json.dumps(flat, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:8]
 
 
