@@ -3,8 +3,14 @@
     python bench/loss_step.py --episodes 32 --steps 40 --agents 3 --obstacles 2 --samples 10
     python bench/loss_step.py --algo shapley --exact          # one algorithm
     python bench/loss_step.py --table                         # every algorithm, same batch (markdown)
+    python bench/loss_step.py --table --networks app          # the same with code-train's default networks
     python bench/loss_step.py --shapley-scaling 2 3 4 5 6     # Shapley Q: exact vs sampled against n
     python bench/loss_step.py --code-grid 2 3 5 --grid-samples 1 10 50   # CoDe vs a plain update against n·K
+
+``--networks paper`` (the default) builds each loss on the paper's networks: the raw observation
+array, one critic, no target actor (``learner=paper``, ``algo.features=raw``); ``--networks app``
+builds every registered algorithm as ``code-train algo=<name>`` does by default (its config's
+``build``: heading-frame features, TD3's twin critics and target actor where it has them).
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import warnings
 import torch
 from tensordict import TensorDict
 
+from code_torchrl.algorithms import ALGORITHMS, ExplorationConfig, TaskSpec
 from code_torchrl.losses import CoDeLoss, ComaLoss, IQLLoss, MADDPGLoss, ShapleyLoss, VDNLoss
 from code_torchrl.models import (
     AgentCritic,
@@ -57,7 +64,9 @@ def synthetic_batch(E, T, n, V, S, device, n_bins=11):
 
 
 def make_loss(algo, n, V, S, a):
-    """The loss of ``algo`` with the networks the training application builds for it."""
+    """The loss of ``algo`` on the networks ``a.networks`` names (module docstring)."""
+    if a.networks == "app":
+        return app_loss(algo, n, V, S, a)
     D = V * 8
     if algo == "coma":
         return ComaLoss(CategoricalGRUActor((V, 4, 2), n, a.bins), ComaCritic(n, D, S, a.bins), n_agents=n, n_bins=a.bins)
@@ -75,6 +84,20 @@ def make_loss(algo, n, V, S, a):
     raise ValueError(f"algo={algo!r} is invalid; allowed: {', '.join(ALGOS)}")
 
 
+def app_loss(algo, n, V, S, a):
+    """``code-train algo=<algo>``'s loss with its default config, but for the flags of this bench."""
+    cls = ALGORITHMS[algo]
+    fields = set(cls.__dataclass_fields__)
+    flags = {"num_samples": a.samples, "num_permutations": a.permutations, "n_bins": a.bins,
+             "actor_update": a.actor_update, "exact_shapley": a.exact or None}
+    if algo == "code":
+        flags["baseline"] = a.baseline
+    config = cls(**{key: value for key, value in flags.items() if key in fields})
+    config.check()
+    task = TaskSpec(n_agents=n, obs_shape=(V, 4, 2), state_dim=S, n_obstacles=V - n)
+    return config.build(task, ExplorationConfig()).loss
+
+
 def time_update(loss, td, repeats, dev) -> float:
     """Milliseconds per forward + backward + Adam step."""
     loss = loss.to(dev)
@@ -83,7 +106,7 @@ def time_update(loss, td, repeats, dev) -> float:
     def step():
         out = loss(td)
         opt.zero_grad()
-        (out["loss_actor"] + out["loss_value"]).backward()
+        sum(out[key] for key in out.keys() if key.startswith("loss_")).backward()
         opt.step()
 
     for _ in range(3):
@@ -144,7 +167,9 @@ def main():
     p.add_argument("--samples", type=int, default=10)
     p.add_argument("--baseline", default="counterfactual")
     p.add_argument("--actor-update", default="stochastic")
-    p.add_argument("--algo", default="code", choices=ALGOS)
+    p.add_argument("--algo", default="code", choices=sorted(ALGORITHMS))
+    p.add_argument("--networks", default="paper", choices=("paper", "app"),
+                   help="the paper's networks, or code-train's defaults for every registered algorithm")
     p.add_argument("--permutations", type=int, default=5, help="Shapley Q: sampled orderings M")
     p.add_argument("--exact", action="store_true", help="Shapley Q: every coalition with its Shapley weight")
     p.add_argument("--bins", type=int, default=11, help="COMA: heading bins")
@@ -157,6 +182,8 @@ def main():
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     a = p.parse_args()
+    if a.networks == "paper" and a.algo not in ALGOS:
+        p.error(f"--algo {a.algo} is invalid with --networks paper; allowed: {', '.join(ALGOS)} (or --networks app)")
     warnings.filterwarnings("ignore", message="No target network updater")
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -189,12 +216,15 @@ def main():
     V, S, td = batch(n)
     if a.table:
         print(f"device={dev} E={E} T={T} n={n} obstacles={a.obstacles} K={a.samples} M={a.permutations} "
-              f"bins={a.bins}; CoDe: baseline={a.baseline}, actor_update={a.actor_update}\n")
+              f"bins={a.bins}; CoDe: baseline={a.baseline}, actor_update={a.actor_update}; networks={a.networks}\n")
         print("| algorithm | critic rows per step | ms per update |")
         print("|---|---|---|")
-        for algo in ALGOS:
+        for algo in sorted(ALGORITHMS) if a.networks == "app" else ALGOS:
             ms = time_update(make_loss(algo, n, V, S, a), td, a.repeats, dev)
-            print(f"| {algo} | {critic_evaluations(algo, n, a)} | {ms:.1f} |")
+            rows = critic_evaluations(algo, n, a) if a.networks == "paper" else "—"
+            print(f"| {algo} | {rows} | {ms:.1f} |")
+        if a.networks == "app":  # Shapley Q is exact at n <= 3 by default already
+            return
         exact = a.exact
         a.exact = True
         ms = time_update(make_loss("shapley", n, V, S, a), td, a.repeats, dev)
