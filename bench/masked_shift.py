@@ -56,11 +56,13 @@ def _rollout_steps(learner, cfg, steps: int, seed: int) -> TensorDictBase:
     return rollout.reshape(-1)
 
 
-def measure(checkpoint: str, steps: int, seed: int, num_samples: int | None = None) -> tuple[MaskedShift, str]:
+def measure(checkpoint: str, steps: int, seed: int, num_samples: int | None = None,
+            rollout: bool = False) -> tuple[MaskedShift, str]:
     """:class:`MaskedShift` of a checkpoint's critic on ``steps`` transitions, and where they came from.
 
     ``num_samples``: the counterfactual baseline's ``K`` (default: the run's ``algo.num_samples``,
-    10 for MADDPG, which has none)."""
+    10 for MADDPG, which has none); ``rollout``: the exploring policy's transitions even when the
+    run kept its replay buffer (to compare a run that kept one with one that did not)."""
     learner, cfg, state = load_learner(checkpoint)
     if cfg.algo.name not in ALGOS:
         raise ValueError(f"algo {cfg.algo.name!r} has no mask-aware central critic Q(s, o, a); allowed: {' | '.join(ALGOS)}")
@@ -68,7 +70,7 @@ def measure(checkpoint: str, steps: int, seed: int, num_samples: int | None = No
     loss = learner.loss
     name = state.get("buffer_file")
     path = Path(checkpoint).parent / name if name else None
-    data = _buffer_steps(path, loss, cfg) if path is not None and path.is_file() else None
+    data = _buffer_steps(path, loss, cfg) if not rollout and path is not None and path.is_file() else None
     with torch.random.fork_rng(devices=[]):  # the exploration noise and the baseline's draws, repeatable per seed
         torch.manual_seed(seed)
         if data is not None:
@@ -87,12 +89,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0, help="which transitions, the rollout and the baseline's draws")
     parser.add_argument("--samples", type=int, default=None,
                         help="uniform actions per coalition of the counterfactual baseline (default: the run's algo.num_samples, else 10)")
+    parser.add_argument("--rollout", action="store_true", help="the exploring policy's transitions even when the run kept its buffer")
     args = parser.parse_args(argv)
     if args.steps < 1 or (args.samples is not None and args.samples < 1):
         sys.exit(f"masked_shift: --steps={args.steps} and --samples={args.samples} must be >= 1")
     torch.set_num_threads(1)
     try:
-        report, source = measure(args.checkpoint, args.steps, args.seed, args.samples)
+        report, source = measure(args.checkpoint, args.steps, args.seed, args.samples, args.rollout)
     except (FileNotFoundError, ValueError) as err:
         sys.exit(f"masked_shift: {err}")
     print(f"{args.checkpoint}: {report.steps} transitions from the {source}; critic member 0, "

@@ -50,6 +50,8 @@ def test_a_run_folder_is_measured_on_its_replay_buffer(tmp_path):
     report, source = bench.measure(str(tmp_path / "checkpoint.pt"), steps=50, seed=1)
     assert source == "replay buffer buffer-000000008.pt" and report.steps == 50 and report.num_samples == 2
     assert finite_rows(report, 2)
+    flown, source = bench.measure(str(tmp_path / "checkpoint.pt"), steps=50, seed=1, rollout=True)
+    assert source.startswith("rollout of the exploring policy") and finite_rows(flown, 2)
 
 
 def test_bad_arguments_and_critics_without_mask_bits_are_one_line_errors(tmp_path):
