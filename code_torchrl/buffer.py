@@ -184,12 +184,7 @@ class StepReplayBuffer:
     def state_dict(self) -> dict:
         """The held episodes' steps (not the whole storage), the episode table and the cursor."""
         slots = self._slots()
-        if self.count:
-            index = torch.cat([torch.arange(s, s + n) for s, n in zip(self.starts[slots].tolist(),
-                                                                     self.lengths[slots].tolist())])
-            rows = self.storage.get(index).clone().to_dict()
-        else:
-            rows = {}
+        rows = self.storage.get(_step_index(self.starts[slots], self.lengths[slots])).clone().to_dict() if self.count else {}
         return {"format": "steps-1", "rows": rows, "starts": self.starts[slots].clone(),
                 "lengths": self.lengths[slots].clone(), "cursor": self.cursor, "capacity": self.capacity}
 
@@ -202,10 +197,14 @@ class StepReplayBuffer:
         count = starts.numel()
         if count:
             rows = TensorDict(state["rows"], batch_size=[int(lengths.sum())])
-            index = torch.cat([torch.arange(s, s + n) for s, n in zip(starts.tolist(), lengths.tolist())])
-            self.storage.set(index, rows.select(*self.keys, strict=False))
+            self.storage.set(_step_index(starts, lengths), rows.select(*self.keys, strict=False))
         self.head, self.count, self.cursor = 0, count, state["cursor"]
         self.starts[:count], self.lengths[:count] = starts, lengths
+
+
+def _step_index(starts: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """The storage positions of the episodes at ``starts`` with ``lengths``, one after the other."""
+    return torch.cat([torch.arange(s, s + n) for s, n in zip(starts.tolist(), lengths.tolist())])
 
 
 ReplayBufferT = EpisodeReplayBuffer | StepReplayBuffer

@@ -342,12 +342,9 @@ class Trainer:
                         info, steps = self.learner.update_on_policy(batch)
                     else:
                         self.buffer.extend(batch)
-                        count = self._updates_for(k)
-                        if count:  # no step this batch: the last step's info is logged again
-                            info, steps = self.learner.update_off_policy(self.buffer.sample, count,
-                                                                         self.gradient_steps["critic"])
-                        else:
-                            steps = dict.fromkeys(self.gradient_steps, 0)
+                        step_info, steps = self.learner.update_off_policy(
+                            self.buffer.sample, self._updates_for(k), self.gradient_steps["critic"])
+                        info = step_info or info  # no step this batch: the last step's info is logged again
                     self.updates += steps["critic"]
                     for group, count in steps.items():
                         self.gradient_steps[group] += count
