@@ -221,7 +221,8 @@ def config_diff(saved: Any, requested: Any) -> list[str]:
 # Keys added after the hash had named multirun folders, each at the value that behaves as the
 # code did before it existed: at that value a key stays out of the hash, so rerunning a sweep
 # made before it finds its finished runs. A key added later goes here with its neutral value.
-HASH_NEUTRAL: dict[str, Any] = {"algo.policy_delay": 1, "algo.buffer_steps": 0, "train.init_from": ""}
+HASH_NEUTRAL: dict[str, Any] = {"algo.policy_delay": 1, "algo.buffer_steps": 0, "train.init_from": "",
+                                 "exploration.agent_fraction": 1.0, "exploration.noise_correlation": 0.0}
 
 
 def config_hash(cfg: Any) -> str:
@@ -319,6 +320,14 @@ def validate(cfg: Any) -> None:
     _check(0.0 <= cfg.exploration.eps_end <= cfg.exploration.eps_start <= 1.0, "exploration.eps_start/eps_end",
            (cfg.exploration.eps_start, cfg.exploration.eps_end), "0 <= eps_end <= eps_start <= 1")
     _check(cfg.exploration.noise_std >= 0, "exploration.noise_std", cfg.exploration.noise_std, ">= 0")
+    _check(0.0 < cfg.exploration.agent_fraction <= 1.0, "exploration.agent_fraction",
+           cfg.exploration.agent_fraction, "a float in (0, 1]")
+    _check(0.0 <= cfg.exploration.noise_correlation < 1.0, "exploration.noise_correlation",
+           cfg.exploration.noise_correlation, "a float in [0, 1)")
+    if not ALGORITHMS[cfg.algo.name].noise_exploration:
+        for key, neutral in (("agent_fraction", 1.0), ("noise_correlation", 0.0)):
+            _check(cfg.exploration[key] == neutral, f"exploration.{key}", cfg.exploration[key],
+                   f"{neutral} with algo={cfg.algo.name} (it explores by its own policy, not by exploration noise)")
     _check(cfg.train.collector_workers >= 0 and (cfg.train.collector_workers == 0 or cfg.train.num_envs % cfg.train.collector_workers == 0),
            "train.collector_workers", cfg.train.collector_workers, ">= 0 and dividing train.num_envs")
     _check(cfg.train.shield_buffer >= 0.0, "train.shield_buffer", cfg.train.shield_buffer, "a float >= 0 (metres)")

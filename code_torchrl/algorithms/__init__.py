@@ -37,5 +37,5 @@ __all__ = [
 
 def build_learner(cfg: Any, env: EnvBase) -> Learner:
     """The learner of a composed run config (``cfg.algo``, ``cfg.exploration``) on ``env``'s task."""
-    exploration = ExplorationConfig(**{key: cfg.exploration[key] for key in ("eps_start", "eps_end", "anneal_episodes", "noise_std")})
+    exploration = ExplorationConfig(**{key: cfg.exploration[key] for key in ExplorationConfig.__dataclass_fields__})
     return algo_config(cfg.algo).build(TaskSpec.of(env), exploration)

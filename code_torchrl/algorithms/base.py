@@ -47,6 +47,15 @@ class ExplorationConfig:
     eps_end: float = 0.1
     anneal_episodes: int = 2000  # the paper anneals over 12000 episodes of a much longer run
     noise_std: float = 0.5
+    # < 1: only this share of the UAVs, drawn per episode, explore (models.EpsilonMixExploration)
+    agent_fraction: float = 1.0
+    # > 0: each UAV's noise is an AR(1) process over the episode with this coefficient
+    noise_correlation: float = 0.0
+
+    @property
+    def paper_form(self) -> bool:
+        """Whether the noise is the paper's: every UAV, independent per step."""
+        return self.agent_fraction == 1.0 and self.noise_correlation == 0.0
 
 
 @dataclass(frozen=True)
@@ -109,6 +118,9 @@ class AlgoConfig(ABC):
 
     #: whether the learner updates on each collected batch right away (no replay buffer)
     on_policy: ClassVar[bool] = False
+    #: whether the learner explores by the epsilon-mix noise of ``exploration.*`` (COMA and PPO
+    #: explore by their own policies, so the noise options do not apply to them)
+    noise_exploration: ClassVar[bool] = True
     #: shared settings (``actor_lr``, ``critic_lr``, ``grad_clip``, ``updates_per_episode``,
     #: ``features``) this algorithm sets otherwise by default, each with the reason (tests/test_fairness.py)
     tuning_exceptions: ClassVar[dict[str, str]] = {}
@@ -147,6 +159,8 @@ class AlgoConfig(ABC):
             eps_end=exploration.eps_end,
             annealing_episodes=exploration.anneal_episodes,
             noise_std=exploration.noise_std,
+            agent_fraction=exploration.agent_fraction,
+            noise_correlation=exploration.noise_correlation,
         )
 
     @abstractmethod

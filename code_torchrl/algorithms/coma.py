@@ -38,6 +38,7 @@ class ComaConfig(AlgoConfig):
     actor_updates: int = 1
 
     on_policy: ClassVar[bool] = True
+    noise_exploration: ClassVar[bool] = False
 
     def check(self) -> None:
         super().check()

@@ -84,6 +84,7 @@ class PPOConfig(AlgoConfig):
     init_std: float = 0.5
 
     on_policy: ClassVar[bool] = True
+    noise_exploration: ClassVar[bool] = False
 
     def check(self) -> None:
         super().check()

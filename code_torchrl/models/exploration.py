@@ -66,6 +66,21 @@ class EpsilonMixExploration(AnnealedEpsilon):
 
     Reads ``loc_key``, writes ``action_key`` clipped to ``[low, high]``; without noise
     (the deterministic action) under any exploration type but ``RANDOM``.
+
+    Two options for large swarms, whose members otherwise collide with each other under
+    independent per-step noise before they meet an obstacle (both off by default, and then
+    the module draws exactly what it always drew):
+
+    - ``agent_fraction < 1``: at the start of each episode (``is_init_key`` true) every UAV of
+      that environment is chosen to explore with this probability; the others fly ``pi(o)``
+      unchanged for the whole episode.
+    - ``noise_correlation = rho > 0``: the noise of each UAV is an AR(1) process over the
+      episode's steps, ``N_t = rho N_{t-1} + sqrt(1 - rho^2) Z_t`` (the same spread
+      ``noise_std``, drawn fresh at an episode's first step), so a UAV holds a turn for
+      about ``1 / (1 - rho)`` steps instead of jittering around its course.
+
+    Both keep per-environment state between calls (one collector's batch of environments);
+    a tensordict without ``is_init_key`` (or of another batch shape) starts every row afresh.
     """
 
     def __init__(
@@ -75,23 +90,67 @@ class EpsilonMixExploration(AnnealedEpsilon):
         eps_end: float = 0.1,
         annealing_episodes: int = 12_000,
         noise_std: float = 1.0,
+        agent_fraction: float = 1.0,
+        noise_correlation: float = 0.0,
         loc_key: NestedKey = ("agents", "loc"),
         action_key: NestedKey = ("agents", "action"),
+        is_init_key: NestedKey = "is_init",
         low: float = -1.0,
         high: float = 1.0,
     ):
         super().__init__(eps_init=eps_init, eps_end=eps_end, annealing_episodes=annealing_episodes)
+        if not 0.0 < agent_fraction <= 1.0:
+            raise ValueError(f"agent_fraction={agent_fraction!r} is invalid; allowed: a float in (0, 1]")
+        if not 0.0 <= noise_correlation < 1.0:
+            raise ValueError(f"noise_correlation={noise_correlation!r} is invalid; allowed: a float in [0, 1)")
         self.loc_key = unravel_key(loc_key)
         self.action_key = unravel_key(action_key)
+        self.is_init_key = unravel_key(is_init_key)
         self.in_keys = [self.loc_key]
         self.out_keys = [self.action_key]
         self.noise_std, self.low, self.high = float(noise_std), float(low), float(high)
+        self.agent_fraction, self.noise_correlation = float(agent_fraction), float(noise_correlation)
+        self._noise: torch.Tensor | None = None  # the previous step's noise (noise_correlation > 0)
+        self._explorers: torch.Tensor | None = None  # the UAVs exploring this episode (agent_fraction < 1)
+
+    def _episode_starts(self, tensordict: TensorDictBase, loc: torch.Tensor, state: torch.Tensor | None) -> torch.Tensor:
+        """``[*B, 1, 1]``: true where an environment begins an episode (or has no state yet)."""
+        lead = loc.shape[:-2]
+        if state is None or state.shape != loc.shape:
+            return torch.ones((*lead, 1, 1), dtype=torch.bool, device=loc.device)
+        is_init = tensordict.get(self.is_init_key, None)
+        if is_init is None:
+            return torch.ones((*lead, 1, 1), dtype=torch.bool, device=loc.device)
+        return is_init.to(torch.bool).reshape(*lead, -1)[..., :1].unsqueeze(-1)
+
+    def _draw_noise(self, tensordict: TensorDictBase, loc: torch.Tensor) -> torch.Tensor:
+        fresh = torch.randn_like(loc) * self.noise_std
+        if self.noise_correlation == 0.0:
+            return fresh
+        rho = self.noise_correlation
+        starts = self._episode_starts(tensordict, loc, self._noise)
+        noise = fresh if self._noise is None or self._noise.shape != loc.shape else \
+            torch.where(starts, fresh, rho * self._noise + math.sqrt(1.0 - rho * rho) * fresh)
+        self._noise = noise
+        return noise
+
+    def _explorer_mask(self, tensordict: TensorDictBase, loc: torch.Tensor) -> torch.Tensor:
+        drawn = torch.rand(loc.shape[:-1], device=loc.device).unsqueeze(-1) < self.agent_fraction
+        drawn = drawn.expand_as(loc)
+        starts = self._episode_starts(tensordict, loc, self._explorers)
+        mask = drawn if self._explorers is None or self._explorers.shape != loc.shape else \
+            torch.where(starts, drawn, self._explorers)
+        self._explorers = mask
+        return mask
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loc = tensordict.get(self.loc_key)
         if _explores():
-            noise = torch.randn_like(loc) * self.noise_std
-            action = (loc * (1 - self.eps) + noise * self.eps).clamp(self.low, self.high)
+            noise = self._draw_noise(tensordict, loc)
+            action = loc * (1 - self.eps) + noise * self.eps
+            if self.agent_fraction < 1.0:
+                action = torch.where(self._explorer_mask(tensordict, loc), action, loc)
+            action = action.clamp(self.low, self.high)
         else:
             action = loc
         tensordict.set(self.action_key, action)
