@@ -9,7 +9,8 @@ Measures, for each batch size B, single-threaded by default:
   process waited for a core, wall time does not).
 - ``env.rollout``: ``env.rollout(T, zero_policy, auto_reset=True,
   break_when_any_done=False)``: auto-reset ON, finished environments are reset inside
-  the rollout (TorchRL's ``step_and_maybe_reset``), results stacked into ``[B, T]``.
+  the rollout (TorchRL's ``step_and_maybe_reset``), results stacked into ``[B, T]``;
+  wall-clock and CPU time, as for ``env.step``.
 - VMAS ``navigation`` with 3 agents, ``vmas.make_env("navigation", num_envs=B,
   n_agents=3, device="cpu", continuous_actions=True)``, stepped with random actions.
 - The floor of TorchRL's own ``EnvBase.step`` at B = 1: an env with the same specs
@@ -77,8 +78,8 @@ def time_env_step(B: int, steps: int, repeats: int) -> tuple[float, float]:
     return best_w, best_c
 
 
-def time_rollout(B: int, steps: int, repeats: int) -> float:
-    """Best wall seconds per env-step batch of ``env.rollout`` with auto-reset on."""
+def time_rollout(B: int, steps: int, repeats: int) -> tuple[float, float]:
+    """Best (wall, cpu) seconds per env-step batch of ``env.rollout`` with auto-reset on."""
     env = SwarmAvoidanceEnv(3, 2, batch_size=B, seed=0)
     zero = torch.zeros(B, 3, 1)
 
@@ -86,12 +87,13 @@ def time_rollout(B: int, steps: int, repeats: int) -> float:
         return td.set(("agents", "action"), zero)
 
     env.rollout(5, policy, auto_reset=True, break_when_any_done=False)
-    best = float("inf")
+    best_w = best_c = float("inf")
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.thread_time()
         env.rollout(steps, policy, auto_reset=True, break_when_any_done=False)
-        best = min(best, (time.perf_counter() - t0) / steps)
-    return best
+        best_w = min(best_w, (time.perf_counter() - w0) / steps)
+        best_c = min(best_c, (time.thread_time() - c0) / steps)
+    return best_w, best_c
 
 
 def time_vmas(B: int, steps: int, repeats: int) -> float | None:
@@ -172,23 +174,24 @@ def main() -> None:
     for B in args.batch_sizes:
         n = steps_for(B, args.steps)
         wall, cpu = time_env_step(B, n * (5 if B == 1 else 1), args.repeats)
-        roll = time_rollout(B, min(n, 60), args.repeats)
+        roll, roll_cpu = time_rollout(B, min(n, 60), args.repeats)
         vm = None if args.skip_vmas else time_vmas(B, max(5, n // 4), args.repeats)
-        rows.append((B, wall, cpu, roll, vm))
-        print(f"B={B}: env.step {wall * 1e6:.0f} us (cpu {cpu * 1e6:.0f} us), rollout {roll * 1e6:.0f} us/step"
+        rows.append((B, wall, cpu, roll, roll_cpu, vm))
+        print(f"B={B}: env.step {wall * 1e6:.0f} us (cpu {cpu * 1e6:.0f} us), rollout {roll * 1e6:.0f} us/step "
+              f"(cpu {roll_cpu * 1e6:.0f} us)"
               + ("" if vm is None else f", vmas {vm * 1e6:.0f} us/step"), flush=True)
     floor = torchrl_floor(2000, args.repeats)
     load_after = loadavg()
 
     lines = [
         "| B | `env.step` (µs) | env-steps/s, `env.step` | same, CPU time | env-steps/s, `rollout` (auto-reset) "
-        "| VMAS `navigation` env-steps/s | ratio to VMAS |",
-        "|---:|---:|---:|---:|---:|---:|---:|",
+        "| same, CPU time | VMAS `navigation` env-steps/s | ratio to VMAS |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for B, wall, cpu, roll, vm in rows:
+    for B, wall, cpu, roll, roll_cpu, vm in rows:
         ratio = "–" if vm is None else f"{vm / wall:.0f}×"
         lines.append(f"| {B} | {wall * 1e6:,.0f} | {fmt_rate(B / wall)} | {fmt_rate(B / cpu)} | {fmt_rate(B / roll)} "
-                     f"| {fmt_rate(None if vm is None else B / vm)} | {ratio} |")
+                     f"| {fmt_rate(B / roll_cpu)} | {fmt_rate(None if vm is None else B / vm)} | {ratio} |")
     table = "\n".join(lines)
     versions = f"torch {torch.__version__}, torchrl {_version('torchrl')}, tensordict {_version('tensordict')}"
     if not args.skip_vmas:

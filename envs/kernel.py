@@ -37,9 +37,18 @@ class BatchedKernel:
 
     def prepare_observation(self) -> None:
         """Displacements of the UAVs and every column relative to each ego, at the current positions."""
+        self.prepare_headings()
+        self.prepare_pairs()
+
+    def prepare_headings(self) -> None:
+        """``heading_unit`` and the UAVs' displacements over a step at the current headings."""
         ws = self.ws
         ws.unit_heading()
         torch.mul(ws.heading_unit, ws.step_length, out=ws.uav_disp)
+
+    def prepare_pairs(self) -> None:
+        """Region ``pairs``: every column's position and displacement relative to each ego UAV."""
+        ws = self.ws
         torch.index_select(ws.objects, 0, ws.pair_rows, out=ws.pairs_rows)
         ws.pairs.sub_(ws.uav_rows)
 

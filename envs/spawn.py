@@ -62,6 +62,9 @@ class Spawner:
 
     def write(self, t: dict[str, torch.Tensor], idx) -> None:
         """Start new episodes in the environments ``idx`` (a slice or an index tensor) from tables ``t``."""
+        if not isinstance(idx, slice):
+            self._write_columns(t, idx)
+            return
         ws, rules = self.ws, self.rules
         ws.uav_xy[..., idx] = t["uav_pos"]
         ws.start[..., idx] = t["uav_pos"]
@@ -74,7 +77,26 @@ class Spawner:
         ws.current_wp[..., idx] = t["wp"][:, :1]
         ws.target_xy[..., idx] = t["wp"][:, 0, :2]
         ws.wp_index[:, idx] = 0
-        for buf, val in ((ws.arrived, 0.0), (ws.active, 1.0), (ws.turn_scale, rules.max_turn),
-                         (ws.step_length, rules.uav_speed * rules.dt), (ws.present_uav, 1.0),
-                         (ws.pair_penalty_uav, 0.0), (ws.wp_not_last, float(ws.n_waypoints > 1))):
+        for buf, val in self._fills():
             buf[..., idx] = val
+
+    def _fills(self) -> tuple[tuple[torch.Tensor, float], ...]:
+        """The per-UAV tables a new episode sets to one value: (buffer, value)."""
+        ws, rules = self.ws, self.rules
+        return ((ws.arrived, 0.0), (ws.active, 1.0), (ws.turn_scale, rules.max_turn),
+                (ws.step_length, rules.uav_speed * rules.dt), (ws.present_uav, 1.0),
+                (ws.pair_penalty_uav, 0.0), (ws.wp_not_last, float(ws.n_waypoints > 1)))
+
+    def _write_columns(self, t: dict[str, torch.Tensor], idx: torch.Tensor) -> None:
+        """:meth:`write` for an index tensor: ``index_copy_`` / ``index_fill_`` along the batch
+        dimension (the same values as indexed assignment, several times faster on small tables)."""
+        ws, rules = self.ws, self.rules
+        pos, wp, ovel = t["uav_pos"], t["wp"], t["ovel"]
+        for buf, val in ((ws.uav_xy, pos), (ws.start, pos), (ws.heading_plus_pi_nb, t["heading_plus_pi"]),
+                         (ws.waypoints, wp), (ws.obstacle_xy, t["obs_pos"]), (ws.obstacle_vel, ovel),
+                         (ws.obstacle_disp, ovel * rules.dt), (ws.state_obstacle_vel, ovel / rules.uav_speed),
+                         (ws.current_wp, wp[:, :1]), (ws.target_xy, wp[:, 0, :2])):
+            buf.index_copy_(buf.dim() - 1, idx, val)
+        ws.wp_index.index_fill_(1, idx, 0)
+        for buf, val in self._fills():
+            buf.index_fill_(buf.dim() - 1, idx, val)

@@ -26,6 +26,7 @@ from torchrl.envs import EnvBase
 
 from ._scalar import ScalarKernel
 from .kernel import BatchedKernel
+from .partial import ResetObserver, merge_reset_rows
 from .physics import wrap_angle
 from .render import render_scene
 from .rules import TaskRules
@@ -139,6 +140,7 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         for name, spec in make_specs(B, n_uavs, n_obstacles, self.state_dim, self.device).items():
             setattr(self, name, spec)
         self._action_shape = torch.Size((B, n_uavs, 1))  # checked on every step: one Size comparison
+        self._done_shape = torch.Size((B, 1))
         self._ws = Workspace(self.rules, n_uavs, n_obstacles, n_waypoints, B, self.device)
         self._ws.refresh_arrival()
         self._kernel = BatchedKernel(self.rules, self._ws, self.device)
@@ -148,6 +150,7 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         self.use_scalar_step = B == 1 and self.device.type == "cpu"
         self._rng = torch.Generator(device=self.device)
         self._spawn = Spawner(self.rules, self._ws, self._rng, self.device, self.scenario_kwargs)
+        self._reset_observer = ResetObserver(self.rules, self._ws, self.device)
         self._set_seed(seed)
         # running metrics (a plain dict, so updating them costs no Module attribute logic):
         # always replaced, never written in place, so a tensordict returned earlier keeps
@@ -220,8 +223,18 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
                           else val.index_fill(0, idx, 0))
                     for key, val in self._metric.items()
                 }
-        self._kernel.prepare_observation()
-        obs, visible, state = self._kernel.observe(self._metric["steps"])
+        if full:
+            self._kernel.prepare_observation()
+            obs, visible, state = self._kernel.observe(self._metric["steps"])
+        elif self._reset_observer.worthwhile(idx.numel()):
+            # only the reset rows are used (TorchRL keeps the others from the step): observe just those
+            self._kernel.prepare_headings()
+            obs, visible, state = self._reset_observer.observe(idx, self._metric["steps"])
+        elif idx.numel():
+            self._kernel.prepare_observation()
+            obs, visible, state = self._kernel.observe(self._metric["steps"])
+        else:
+            obs, visible, state = self._no_observation()
         if self.record_trajectories and (full or bool(mask[0])):
             self.history = []
             self._record()
@@ -230,6 +243,25 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
             {"observation": obs, "visible": visible, "individual_reward": torch.zeros(B, n, 1, device=dev)},
             {"state": state, "done": false, "terminated": false.clone(), "truncated": false.clone()},
         )
+
+    def _no_observation(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Zero observation, visibility and state: the rows of a partial reset that resets nothing."""
+        B, n, V, dev = self.batch_size[0], self.n_uavs, self.n_objects, self.device
+        return (torch.zeros(B, n, V, 4, 2, device=dev), torch.zeros(B, n, V, dtype=torch.bool, device=dev),
+                torch.zeros(B, self.state_dim, device=dev))
+
+    def _reset_proc_data(self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        """TorchRL's processing of a reset's output; a partial reset's rows are merged by
+        :func:`~code_torchrl.envs.partial.merge_reset_rows` (same result, without a bool-mask
+        ``where`` over every leaf)."""
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is None or reset.shape != self._done_shape or self.reset_keys != ["_reset"] or bool(reset.all()):
+            return super()._reset_proc_data(tensordict, tensordict_reset)
+        self._complete_done(self.full_done_spec, tensordict_reset)
+        self._reset_check_done(tensordict, tensordict_reset)
+        if merge_reset_rows(tensordict, tensordict_reset):
+            return tensordict
+        return super()._reset_proc_data(tensordict, tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(("agents", "action"))

@@ -48,7 +48,7 @@ def test_keys_shapes_dtypes(n, m):
     assert env.path_following_action().shape == (B, n, 1)
 
 
-@pytest.mark.parametrize("B,scalar", [(8, False), (1, False), (1, True)])
+@pytest.mark.parametrize("B,scalar", [(8, False), (256, False), (1, False), (1, True)])
 def test_outputs_are_never_written_again(B, scalar):
     """Tensors handed out (kept by rollouts and buffers) keep their values after later steps and resets."""
     env = SwarmAvoidanceEnv(3, 2, batch_size=B, seed=2)
