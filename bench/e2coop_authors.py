@@ -2,19 +2,22 @@
 
     python bench/e2coop_authors.py                                  # authors' and project variants, 5 seeds
     python bench/e2coop_authors.py --variants authors --speeds 0 5 --seeds 2 --particles 50 --iterations 20
-    python bench/e2coop_authors.py --no-formation --uav-speed 10    # the task's episode rule and speed
+    python bench/e2coop_authors.py --uav-steps env                  # every UAV at one speed (the env's own rule)
+    python bench/e2coop_authors.py --no-formation --uav-steps env --uav-speed 10    # the task's episode rule and speed
 
 The scenario is ``code_torchrl.envs.presets`` (geometry of ``runmeE2Coop.m``, episodes ending
-when the formation is restored unless ``--no-formation``). For every speed and planner
+when the formation is restored unless ``--no-formation``; each UAV's step as the authors'
+script sets it unless ``--uav-steps env``). For every speed and planner
 seed one run; per run: energy (total turning Σ|Δheading| over the 3 UAVs, rad; also up to
 the step when every UAV has passed the intruder, and the turning of the planned arcs
 themselves, as the authors' UAVs fly them), minimum
 UAV–intruder and UAV–UAV distance (the env's swept distances), collision, heading sign
 reversals (sign changes between successive turns larger than ``--turn-eps`` rad, summed
-over the UAVs; also with turns over 1° only) and planning time per avoiding UAV (policy-call wall time / UAVs that
+over the UAVs; also with turns over 1° and over 5° only) and planning time per avoiding UAV (policy-call wall time / UAVs that
 ran the PSO in it, over calls with any). Runs are grouped v = 0–4 and v = 5–10, as in
 issue 15, next to the numbers of the authors' MATLAB code from that issue (GNU Octave
-7.3, 3 runs per speed; 1.2–1.4 s per avoiding UAV).
+7.3, 3 runs per speed; 1.2–1.4 s per avoiding UAV) and of one run per speed of their
+script under Octave (``bench/e2coop_octave_phases.py``; docs/results.md).
 
 A variant is ``authors`` or ``project`` optionally followed by ``:key=value,...`` planner
 options, e.g. ``project:collision_weight=0`` or ``authors:pso=adaptive``.
@@ -41,13 +44,18 @@ from code_torchrl.evaluate import cpu_model  # noqa: E402
 from code_torchrl.planners import E2CoopPolicy  # noqa: E402
 from code_torchrl.planners.e2coop import VARIANTS  # noqa: E402
 
-AUTHORS_REFERENCE = {  # issue 15: the authors' code under GNU Octave 7.3, 3 runs per speed; phases: docs/results.md
+AUTHORS_REFERENCE = {  # issue 15: the authors' code under GNU Octave 7.3, 3 runs per speed
     "5–10": {"energy": "10.8 ± 1.3", "u2o": "17.9 (min 13.95)", "u2u": "32.2 (min 31.1)", "collisions": "0 / 18",
-             "reversals": "4–5", "planning_ms": "1200–1400",
-             "phases": "10.0 / 1.8 (v = 10, 1 Octave run)", "reversals_phases": "4, 4 (v = 10)"},
+             "reversals": "4–5", "planning_ms": "1200–1400"},
     "0–4": {"energy": "7.5 ± 0.4", "u2o": "17.9 (min 16.75)", "u2u": "31.8", "collisions": "0 / 15",
-            "reversals": "5 (v = 0)", "planning_ms": "1200–1400",
-            "phases": "6.3 / 1.1 (v = 0, 1 Octave run)", "reversals_phases": "5, 5 (v = 0)"},
+            "reversals": "5 (v = 0)", "planning_ms": "1200–1400"},
+}
+# the authors' script under GNU Octave, 1 run per speed, by bench/e2coop_octave_phases.py (docs/results.md)
+AUTHORS_OCTAVE = {
+    "5–10": {"energy": "10.9 ± 1.3", "phases": "9.4 / 1.5", "u2o": "17.9 (min 14.11)", "u2o_ends": "18.4 (min 14.12)",
+             "reversals": "4–9 (mean 5.5; 4–7; 4–6)", "over_6": "1 / 6", "reversals_phases": "5.5, 9"},
+    "0–4": {"energy": "7.5 ± 0.3", "phases": "6.4 / 1.0", "u2o": "18.4 (min 17.20)", "u2o_ends": "18.5 (min 17.27)",
+            "reversals": "5–11 (mean 7.2; 5–7; 4–5)", "over_6": "2 / 5", "reversals_phases": "7.2, 11"},
 }
 GROUPS = {"0–4": range(0, 5), "5–10": range(5, 11)}
 
@@ -90,10 +98,10 @@ def run(speed: float, seed: int, variant: str, kwargs: dict, args) -> dict:
     """One run of the authors' test; its metrics."""
     centre = None if args.centre_step < 0 else args.centre_step
     ep = E2CoopAuthorsEpisode.make(speed, formation=args.formation, uav_speed=args.uav_speed, max_steps=args.max_steps,
-                                   centre_step=centre)
+                                   centre_step=centre, steps=args.uav_steps)
     env = ep.env
     td = ep.reset()
-    kwargs = {"centre_step": centre, **kwargs}
+    kwargs = {"centre_step": ep.centre_step, **kwargs}  # the planner's field trail follows the episode's centre
     planner = E2CoopPolicy(variant, particles=args.particles, iterations=args.iterations, seed=seed, **kwargs).bind(env)
     turns, per_uav_s = [], []
     # the turning of the planned arcs themselves, as the authors' UAVs fly them: at a planned
@@ -142,6 +150,7 @@ def run(speed: float, seed: int, variant: str, kwargs: dict, args) -> dict:
         "left_arena": out_of_arena, "steps": int(metrics["steps"][0]),
         "reversals": sign_reversals(turns_t, args.turn_eps),
         "reversals_1deg": sign_reversals(turns_t, math.radians(1.0)),
+        "reversals_5deg": sign_reversals(turns_t, math.radians(5.0)),
         "energy_avoidance": float(energy_at_pass.sum()) if energy_at_pass is not None else float(metrics["energy"][0].sum()),
         # the same split of the reversals: until every UAV has passed the intruder / on the way back
         "reversals_avoidance": sign_reversals(turns_t[:n_pass], args.turn_eps), "steps_avoidance": n_pass,
@@ -155,6 +164,7 @@ def summarise(rows: list[dict]) -> dict:
     plan = [s for r in rows for s in r["planning_s"]]
     rev = [r["reversals"] for r in rows]
     rev1 = [r["reversals_1deg"] for r in rows]
+    rev5 = [r["reversals_5deg"] for r in rows]
     return {
         "runs": len(rows), "energy_mean": statistics.fmean(energy), "energy_std": statistics.pstdev(energy),
         "arc_energy_mean": statistics.fmean(r["arc_energy"] for r in rows),
@@ -165,6 +175,7 @@ def summarise(rows: list[dict]) -> dict:
         "collisions": sum(r["collision"] for r in rows), "left_arena": sum(r["left_arena"] for r in rows),
         "success": sum(r["success"] for r in rows), "reversals_min": min(rev), "reversals_max": max(rev),
         "reversals_mean": statistics.fmean(rev), "reversals_1deg_min": min(rev1), "reversals_1deg_max": max(rev1),
+        "reversals_5deg_min": min(rev5), "reversals_5deg_max": max(rev5), "reversals_over_6": sum(x > 6 for x in rev),
         "energy_avoidance_mean": statistics.fmean(r["energy_avoidance"] for r in rows),
         "energy_return_mean": statistics.fmean(r["energy"] - r["energy_avoidance"] for r in rows),
         "reversals_avoidance_mean": statistics.fmean(r["reversals_avoidance"] for r in rows),
@@ -176,12 +187,16 @@ def summarise(rows: list[dict]) -> dict:
 
 def table(results: dict[str, dict[str, dict]]) -> str:
     lines = ["| v | planner | energy (rad, 3 UAVs) | until all passed the intruder / return | of the planned arcs (rad) | min UAV–intruder (m) | at step ends (m) | min UAV–UAV (m) | collisions | left the arena "
-             "| heading sign reversals per run (turns > 1°) | of them until all passed (mean, max) | planning per avoiding UAV (ms, p50 / mean) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| heading sign reversals per run (turns > 1°; > 5°) | runs with more than 6 | of them until all passed (mean, max) | planning per avoiding UAV (ms, p50 / mean) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for group in GROUPS:
         ref = AUTHORS_REFERENCE[group]
-        lines.append(f"| {group} | *authors' code (issue 15)* | {ref['energy']} | {ref.get('phases', '')} | | | {ref['u2o']} | {ref['u2u']} | "
-                     f"{ref['collisions']} | | {ref['reversals']} | {ref.get('reversals_phases', '')} | {ref['planning_ms']} |")
+        lines.append(f"| {group} | *authors' code (issue 15)* | {ref['energy']} | | | | {ref['u2o']} | {ref['u2u']} | "
+                     f"{ref['collisions']} | | {ref['reversals']} | | | {ref['planning_ms']} |")
+        octave = AUTHORS_OCTAVE[group]
+        lines.append(f"| {group} | *authors' code, Octave, 1 run per speed* | {octave['energy']} | {octave['phases']} | | "
+                     f"{octave['u2o']} | {octave['u2o_ends']} | | | | {octave['reversals']} | {octave['over_6']} | "
+                     f"{octave['reversals_phases']} | |")
         for label, groups in results.items():
             s = groups.get(group)
             if s is None:
@@ -194,7 +209,8 @@ def table(results: dict[str, dict[str, dict]]) -> str:
                 f"{s['u2o_ends_mean']:.1f} (min {s['u2o_ends_min']:.2f}) | "
                 f"{s['u2u_mean']:.1f} (min {s['u2u_min']:.2f}) | {s['collisions']} / {s['runs']} | {s['left_arena']} | "
                 f"{s['reversals_min']}–{s['reversals_max']} (mean {s['reversals_mean']:.1f}; "
-                f"{s['reversals_1deg_min']}–{s['reversals_1deg_max']}) | "
+                f"{s['reversals_1deg_min']}–{s['reversals_1deg_max']}; {s['reversals_5deg_min']}–{s['reversals_5deg_max']}) | "
+                f"{s['reversals_over_6']} / {s['runs']} | "
                 f"{s['reversals_avoidance_mean']:.1f}, {s['reversals_avoidance_max']} | {plan} |")
     return "\n".join(lines) + "\n"
 
@@ -207,9 +223,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--particles", type=int, default=200)
     ap.add_argument("--iterations", type=int, default=100)
     ap.add_argument("--uav-speed", type=float, default=None, help="default: the authors' step length max(v, 5)")
+    ap.add_argument("--uav-steps", choices=("authors", "env"), default="authors",
+                    help="authors (default): each UAV's step as the authors' script sets it (max(v, 5) while avoiding, "
+                         "5 m otherwise, none within 5 m of its slot); env: every UAV flies the env's one speed")
     ap.add_argument("--centre-step", type=float, default=-1.0,
                     help="the virtual centre's move per step after the first, in the episode and the planner's field "
-                         "(the authors' script: 5 m); -1 (default): the UAV step")
+                         "(the authors' script: 5 m); -1 (default): 5 m with --uav-steps authors, the UAV step with env")
     ap.add_argument("--no-formation", dest="formation", action="store_false",
                     help="the task's episode rule instead of the authors' formation restoration")
     ap.add_argument("--max-steps", type=int, default=80)
@@ -222,6 +241,8 @@ def main(argv: list[str] | None = None) -> dict:
     if args.seeds < 1 or args.particles < 2 or args.iterations < 0 or args.threads < 1 or args.max_steps < 1:
         raise SystemExit(f"e2coop_authors: seeds={args.seeds} (>= 1), particles={args.particles} (>= 2), "
                          f"iterations={args.iterations} (>= 0), threads={args.threads} (>= 1), max_steps={args.max_steps} (>= 1)")
+    if args.uav_steps == "authors" and not args.formation:
+        raise SystemExit("e2coop_authors: --uav-steps authors needs the formation rule; allowed with --no-formation: --uav-steps env")
     bad = [v for v in args.speeds if v < 0]
     if bad:
         raise SystemExit(f"e2coop_authors: speeds {bad} are invalid; allowed: numbers >= 0 (metres per step)")
@@ -240,7 +261,8 @@ def main(argv: list[str] | None = None) -> dict:
                f"no GPU used, torch {torch.__version__}, {args.threads} thread(s)")
     print(md + f"\nMachine: {machine}. Command: python bench/e2coop_authors.py {' '.join(argv if argv is not None else sys.argv[1:])}")
     payload = {"machine": machine, "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-               "summary": results, "runs": all_rows, "authors_reference": AUTHORS_REFERENCE}
+               "summary": results, "runs": all_rows, "authors_reference": AUTHORS_REFERENCE,
+               "authors_octave": AUTHORS_OCTAVE}
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(payload, indent=1))

@@ -10,7 +10,10 @@ the script's pass indicator after the step), ``LOG.csv.traj`` the 100 samples of
 flown arc. Energy as ``bench/e2coop_authors.py`` counts it: Σ|Δheading| of the step-end
 chords (start heading 45°, hovering steps skipped), and of the 100-sample arcs; the
 phase split is the first step after which every UAV has passed the intruder; reversals
-count sign changes between turns larger than 1e-3 rad.
+count sign changes between turns larger than 1e-3 rad (also over 1° and over 5° only).
+The minimum UAV–intruder distance at the step ends (as the script records it) and swept
+(the 100 samples of each arc, flown uniformly over the step, against the intruder moving
+from (180, 180) at −135°).
 """
 
 import collections
@@ -44,7 +47,11 @@ def analyse(path, eps=1e-3):
         # first step after which every UAV has passed
         t_pass = next((t for t in range(1, T + 1) if all(float(by_t[t][k]['state_after']) < 0 for k in by_t[t])), T)
         starts = {k + 1: (95 + 20 * math.cos(a), 95 + 20 * math.sin(a)) for k, a in enumerate([-math.pi, -math.pi / 3, math.pi / 3])}
-        e_total = e_pass = 0.0; e_arc = e_arc_pass = 0.0; rev = 0; rev_pass = 0; rev1 = 0
+        e_total = e_pass = 0.0; e_arc = e_arc_pass = 0.0; rev = 0; rev_pass = 0; rev1 = 0; rev5 = 0
+        # the intruder from (180, 180) at -135°, v m per step; at step t it is at intruder(t) (0: the start)
+        ix, iy = v * math.cos(math.radians(-135)), v * math.sin(math.radians(-135))
+        intruder = lambda t: (180 + t * ix, 180 + t * iy)  # noqa: E731
+        u2o_ends = min(math.dist((float(r['x']), float(r['y'])), intruder(int(r['t']))) for r in rs)
         per_uav = {}
         for k in (1, 2, 3):
             prev = starts[k]; head = math.radians(45); turns = []
@@ -63,6 +70,7 @@ def analyse(path, eps=1e-3):
                 return sum(1 for a, b in zip(s, s[1:]) if a != b)
             rev += revs([u for _, u in turns], eps); rev_pass += revs([u for t, u in turns if t <= t_pass], eps)
             rev1 += revs([u for _, u in turns], math.radians(1))
+            rev5 += revs([u for _, u in turns], math.radians(5))
             # arc turning over the 100-sample trajectory
             pts = [starts[k]] + [(x, y) for _, x, y in sorted(tr[(ep, v, k)], key=lambda p: p[0])]
             tt = [0] + [t for t, _, _ in sorted(tr[(ep, v, k)], key=lambda p: p[0])]
@@ -78,10 +86,23 @@ def analyse(path, eps=1e-3):
             e_arc += ea; e_arc_pass += eap
             per_uav[k] = [round(math.degrees(u), 1) for _, u in turns]
         avoid_steps = sum(int(r['avoiding']) for r in rs)
+        # swept: the 100 samples of each step's arc, flown uniformly over the step, against the moving intruder
+        u2o_swept = u2o_ends
+        for (ep_k, v_k, _), samples in tr.items():
+            if (ep_k, v_k) != (ep, v):
+                continue
+            by_step = collections.defaultdict(list)
+            for t, x, y in samples:
+                by_step[t].append((x, y))
+            for t, pts in by_step.items():
+                for i, p in enumerate(pts):
+                    f = i / max(len(pts) - 1, 1)
+                    u2o_swept = min(u2o_swept, math.dist(p, intruder(t - 1 + f)))
         plan = [float(by_t[t][1]['plan_s']) for t in range(1, T + 1)]
         out.append(dict(ep=ep, v=v, steps=T, t_pass=t_pass, energy=e_total, energy_pass=e_pass, energy_return=e_total - e_pass,
                         arc_energy=e_arc, arc_energy_pass=e_arc_pass, reversals=rev, reversals_pass=rev_pass,
-                        reversals_1deg=rev1, avoid_uav_steps=avoid_steps, per_uav=per_uav))
+                        reversals_1deg=rev1, reversals_5deg=rev5, u2o_ends=u2o_ends, u2o_swept=u2o_swept,
+                        avoid_uav_steps=avoid_steps, per_uav=per_uav))
     return out
 
 if __name__ == '__main__':

@@ -133,6 +133,8 @@ class ScalarKernel:
             h = hs - math.pi
             hu.append((math.cos(h), math.sin(h)))
         sdt = [act[i] * sdt_full for i in range(n)]
+        if ws.speed_scaled:
+            sdt = [d * f for d, f in zip(sdt, ws.speed_scale.view(-1).tolist())]
         for i in range(n):
             PD[4 * i + 2] = hu[i][0] * sdt[i]
             PD[4 * i + 3] = hu[i][1] * sdt[i]

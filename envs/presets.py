@@ -24,10 +24,15 @@ centre stops once every UAV has passed, and the run ends when the formation is r
 (every UAV within 5 m of its slot). :class:`E2CoopAuthorsEpisode` applies that rule
 through the same setters (each passed UAV's target becomes its slot, with a 5 m target
 radius); ``formation=False`` keeps the task's rule (fly on to the slot at the
-destination, the env's target radius). Two differences remain: the env's UAVs keep their
-speed where the authors' slow to 5 m per step on the way back, and a UAV that comes
-within 5 m of its still-moving slot hovers there (the env's arrival is final) where the
-authors' waits one step and follows it again.
+destination, the env's target radius). ``steps="env"`` flies every UAV at the env's one speed
+(the UAVs keep their speed where the authors' slow to 5 m per step). ``steps="authors"``
+gives each UAV the authors' step through the env's ``uav_speed_scale``: ``max(speed, 5)``
+while it avoids (the intruder within ``50 + 10 + speed`` and not yet passed), 5 m per step
+otherwise, and none while it is within 5 m of its slot (their "in formation": their UAVs
+hold in the first step at ``speed <= 5``, where the slot is exactly 5 m ahead); the centre
+then moves as theirs does (``max(speed, 5)`` in the first step, 5 m after it). One
+difference remains: a UAV that comes within 5 m of its still-moving slot hovers there (the
+env's arrival is final) where the authors' waits and follows it again.
 """
 from __future__ import annotations
 
@@ -46,7 +51,11 @@ E2COOP_AUTHORS = {
     "intruder_start": (180.0, 180.0),
     "intruder_heading_deg": -135.0,
     "speeds": tuple(range(11)),
+    "guard": 10.0,  # guardDist: the avoidance starts within 50 + guard + speed of the intruder
+    "formation_step": 5.0,  # step of the UAVs that do not avoid, and of the virtual centre after the first step
+    "formation_radius": 5.0,  # "in formation": within this of the slot
 }
+STEP_RULES = ("env", "authors")
 
 
 def _check_speed(speed: float) -> float:
@@ -136,26 +145,36 @@ class E2CoopAuthorsEpisode:
     (``None``: ``uav_speed · dt`` throughout). The authors' centre moves ``max(v, 5)`` in the
     first step and 5 m after it, because their script sets every non-avoiding UAV's step
     length to 5 in the first step and the centre moves at the UAVs' mean step length.
+    ``steps``: ``"env"`` (every UAV flies ``uav_speed · dt``) or ``"authors"`` (each UAV's
+    step as the authors' script sets it, see the module docstring; needs ``formation``;
+    ``centre_step`` then defaults to their 5 m).
     :meth:`make` builds the env with the authors' 5 m "formation restored" radius as its
     target radius.
     """
 
     def __init__(self, env: SwarmAvoidanceEnv, speed: float, *, formation: bool = True, moving_slots: bool = True,
-                 centre_step: float | None = None) -> None:
+                 centre_step: float | None = None, steps: str = "env") -> None:
         self.env, self.speed, self.formation = env, _check_speed(speed), bool(formation)
         self.moving_slots = bool(moving_slots)
         if centre_step is not None and not (math.isfinite(centre_step) and centre_step >= 0):
             raise ValueError(f"E2CoopAuthorsEpisode: centre_step={centre_step!r} is invalid; allowed: None or a number >= 0")
+        if steps not in STEP_RULES:
+            raise ValueError(f"E2CoopAuthorsEpisode: steps={steps!r} is invalid; allowed: {' | '.join(STEP_RULES)}")
+        if steps == "authors" and not self.formation:
+            raise ValueError("E2CoopAuthorsEpisode: steps='authors' needs formation=True (the steps depend on the slots)")
+        self.steps = steps
+        if steps == "authors" and centre_step is None:
+            centre_step = E2COOP_AUTHORS["formation_step"]
         self.centre_step = None if centre_step is None else float(centre_step)
 
     @classmethod
     def make(cls, speed: float, *, formation: bool = True, moving_slots: bool = True, uav_speed: float | None = None,
-             centre_step: float | None = None, **env_kwargs) -> "E2CoopAuthorsEpisode":
+             centre_step: float | None = None, steps: str = "env", **env_kwargs) -> "E2CoopAuthorsEpisode":
         """The env (5 m target radius with ``formation``) and its episode driver."""
         if formation:
-            env_kwargs.setdefault("target_radius", 5.0)
+            env_kwargs.setdefault("target_radius", E2COOP_AUTHORS["formation_radius"])
         return cls(e2coop_authors_env(speed, uav_speed=uav_speed, **env_kwargs), speed, formation=formation,
-                   moving_slots=moving_slots, centre_step=centre_step)
+                   moving_slots=moving_slots, centre_step=centre_step, steps=steps)
 
     def reset(self) -> TensorDictBase:
         td = _authors_reset(self.env, self.speed)
@@ -202,6 +221,19 @@ class E2CoopAuthorsEpisode:
             slots = self.centre[:, None] + self.offsets
             wp[:, :, -1] = torch.where(back[..., None], slots, wp[:, :, -1])
             e.waypoints = wp
+        if self.steps == "authors":
+            e.uav_speed_scale = self._authors_steps(passed) / (e.uav_speed * e.dt)
+
+    def _authors_steps(self, passed: torch.Tensor) -> torch.Tensor:
+        """``[B, n]`` step length of each UAV in this step, as the authors' script sets it."""
+        e, g = self.env, E2COOP_AUTHORS
+        d = (e.obs_pos[:, None] - e.uav_pos[:, :, None]).norm(dim=-1).amin(-1)  # [B, n]
+        avoiding = (d <= 50.0 + g["guard"] + self.speed) & ~passed & ~self.stopped[:, None]
+        slots = self.centre[:, None] + self.offsets
+        # their "<= 5" holds exactly for a slot 5 m ahead in double precision; float32 positions need a millimetre
+        holding = (slots - e.uav_pos).norm(dim=-1) <= g["formation_radius"] + 1e-3
+        step = torch.where(avoiding, e.uav_speed * e.dt, g["formation_step"])
+        return torch.where(~avoiding & holding, 0.0, step)
 
 
 def e2coop_authors_reset(env: SwarmAvoidanceEnv, speed: float) -> TensorDictBase:

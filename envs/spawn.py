@@ -78,3 +78,4 @@ class Spawner:
                          (ws.step_length, rules.uav_speed * rules.dt), (ws.present_uav, 1.0),
                          (ws.pair_penalty_uav, 0.0), (ws.wp_not_last, float(ws.n_waypoints > 1))):
             buf[..., idx] = val
+        ws.speed_scale[..., idx] = 1.0  # a new episode flies the env's speed

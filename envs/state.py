@@ -85,6 +85,25 @@ class StateAccess:
         self._assign(self._ws.arrived.t(), torch.as_tensor(value, dtype=torch.bool, device=self.device).float())
 
     @property
+    def uav_speed_scale(self) -> torch.Tensor:
+        """[B, n] factor on each UAV's step length ``uav_speed · dt`` (1 after a reset); a copy.
+
+        For hand-built scenarios whose UAVs fly different speeds (0: the UAV holds its
+        position, still turning by its action). The swept distances, collisions, arrivals
+        and the path length use the scaled step.
+        """
+        return self._ws.speed_scale.view(self.n_uavs, -1).t().clone()
+
+    @uav_speed_scale.setter
+    def uav_speed_scale(self, value) -> None:
+        value = torch.as_tensor(value, dtype=torch.float32, device=self.device).expand(self.batch_size[0], self.n_uavs)
+        if not bool(torch.isfinite(value).all()) or bool((value < 0).any()):
+            raise ValueError(f"uav_speed_scale={value.tolist()} is invalid; allowed: finite numbers >= 0, shape [B, n]")
+        self._ws.speed_scale.view(self.n_uavs, -1).copy_(value.t())
+        self._ws.speed_scaled = True
+        self.refresh_derived()
+
+    @property
     def step_count(self) -> torch.Tensor:
         """[B] steps taken in the current episode."""
         return self._metric["steps"]

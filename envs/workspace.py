@@ -75,7 +75,11 @@ class Workspace:
         self.active = torch.ones(n, B, **f32)  # 1 − arrived
         self.active_3d = self.active.unsqueeze(1)
         self.turn_scale = z(n, B)  # max_turn · active
-        self.step_length = z(n, 1, B)  # speed · dt · active
+        self.step_length = z(n, 1, B)  # speed · dt · active (· speed_scale once set)
+        # per-UAV factor on the step length, 1 unless set through ``uav_speed_scale`` (hand-built
+        # scenarios whose UAVs fly different speeds); the flag keeps the default path untouched
+        self.speed_scale = torch.ones(n, 1, B, **f32)
+        self.speed_scaled = False
         self.step_length_t = self.step_length.view(n, B).t()
         self.present = torch.ones(V, B, **f32)  # sensed at all (arrived UAVs are not)
         self.present_uav = self.present[:n]
@@ -186,6 +190,8 @@ class Workspace:
         torch.sub(c["one"], self.arrived, out=self.active)
         torch.mul(self.active, c["max_turn"], out=self.turn_scale)
         torch.mul(self.active_3d, c["speed_dt"], out=self.step_length)
+        if self.speed_scaled:
+            self.step_length.mul_(self.speed_scale)
         self.present_uav.copy_(self.active)
         torch.div(self.arrived, self.active, out=self.pair_penalty_uav)  # 0 / 1 = 0, 1 / 0 = +inf
         torch.lt(self.wp_index, self.n_waypoints - 1, out=self.wp_not_last)

@@ -250,3 +250,49 @@ def test_bench_splits_energy_and_reversals_at_the_pass():
     assert float(turns.abs().sum()) == pytest.approx(math.degrees(run["energy"]), rel=1e-3)
     with pytest.raises(SystemExit, match="centre_step=-3.0 is invalid"):
         e2coop_authors.main(["--centre-step", "-3"])
+
+
+def test_authors_steps_hold_slow_and_avoid_as_the_script_does():
+    # v = 3: the slot is exactly 5 m ahead after the centre's first move, so every UAV holds
+    ep = E2CoopAuthorsEpisode.make(3.0, steps="authors")
+    ep.reset()
+    env = ep.env
+    assert ep.centre_step == E2COOP_AUTHORS["formation_step"] == 5.0
+    p0 = env.uav_pos.clone()
+    ep.before_step()
+    assert torch.equal(env.uav_speed_scale, torch.zeros(1, 3))
+    td = ep.env.observe()
+    td.set(("agents", "action"), env.path_following_action())
+    env.step(td)
+    assert torch.equal(env.uav_pos, p0)
+    ep.before_step()  # now 10 m behind the slot: 5 m steps (the env's step at v = 3)
+    assert torch.equal(env.uav_speed_scale, torch.ones(1, 3))
+    # v = 10: 5 m steps (scale 0.5) for the UAVs that do not avoid, the full 10 m for the one that does
+    ep = E2CoopAuthorsEpisode.make(10.0, steps="authors")
+    ep.reset()
+    env = ep.env
+    ep.before_step()
+    assert torch.allclose(env.uav_speed_scale, torch.full((1, 3), 0.5))
+    near = env.uav_pos[0, 2] + 60.0 * torch.tensor([1.0, 1.0]) / math.sqrt(2)  # within 50 + 10 + 10, ahead of UAV 2 only
+    env.obs_pos = near.view(1, 1, 2)
+    ep.before_step()
+    d = (env.uav_pos[0] - near).norm(dim=-1)
+    assert torch.allclose(env.uav_speed_scale[0], torch.where(d <= 70.0, 1.0, 0.5))
+    assert bool((d <= 70.0).any()) and not bool((d <= 70.0).all())
+    with pytest.raises(ValueError, match="steps='planner' is invalid; allowed: env | authors"):
+        E2CoopAuthorsEpisode.make(3.0, steps="planner")
+    with pytest.raises(ValueError, match="steps='authors' needs formation=True"):
+        E2CoopAuthorsEpisode.make(3.0, steps="authors", formation=False)
+
+
+def test_bench_uav_steps_env_keeps_one_speed():
+    import e2coop_authors
+
+    args = ["--variants", "authors", "--speeds", "8", "--seeds", "1", "--particles", "20", "--iterations", "3"]
+    env_rule = e2coop_authors.main(args + ["--uav-steps", "env"])
+    authors_rule = e2coop_authors.main(args)
+    assert authors_rule["args"]["uav_steps"] == "authors" and env_rule["args"]["uav_steps"] == "env"
+    # the authors' UAVs that do not avoid fly 5 m per step, so their run takes more steps than the env's 8 m ones
+    assert authors_rule["runs"]["authors"][0]["steps"] > env_rule["runs"]["authors"][0]["steps"]
+    with pytest.raises(SystemExit, match="--uav-steps authors needs the formation rule"):
+        e2coop_authors.main(["--no-formation"])

@@ -200,6 +200,40 @@ def test_env_reports_a_crossing_collision(other):
     assert float(nxt["agents", "reward"][0, 0, 0]) < -5  # r_collide
 
 
+@pytest.mark.parametrize("B", [1, 3])  # B = 1: the scalar kernel, B = 3: the batched one
+def test_uav_speed_scale_scales_each_step_and_its_swept_checks(B):
+    def head_on(scale):
+        """A UAV at (100, 100) heading east, an obstacle 25 m ahead coming at 10 m/s; one step."""
+        env = SwarmAvoidanceEnv(1, 1, batch_size=B, seed=0, obstacle_speed=10.0)
+        td = env.reset()
+        assert torch.equal(env.uav_speed_scale, torch.ones(B, 1))
+        env.uav_pos = torch.tensor([[[100.0, 100.0]]])
+        env.uav_heading = torch.zeros(1, 1)
+        env.obs_pos = torch.tensor([[[125.0, 100.0]]])
+        env.obs_vel = torch.tensor([[[-10.0, 0.0]]])
+        env.waypoints = torch.tensor([[[[250.0, 100.0]] * 3]])
+        if scale is not None:
+            env.uav_speed_scale = torch.full((B, 1), scale)
+        td["agents", "action"] = torch.zeros(B, 1, 1)
+        return env, env.step(td)["next"]
+
+    env, full = head_on(None)
+    assert env.uav_speed * env.dt == 10.0 and env.d_obs > 5.0
+    assert float(full["metrics", "min_dist_u2o"].max()) == pytest.approx(5.0, abs=1e-4)  # 10 m each: 5 m apart
+    assert bool(full["metrics", "collision"].all())
+    for scale, gap in ((0.0, 15.0), (0.5, 10.0)):
+        env, nxt = head_on(scale)
+        assert torch.allclose(env.uav_pos[..., 0], torch.full((B, 1), 100.0 + 10.0 * scale))
+        assert torch.allclose(nxt["metrics", "path_length"], torch.full((B, 1), 10.0 * scale))
+        assert torch.allclose(nxt["metrics", "min_dist_u2o"], torch.full((B,), gap), atol=1e-4)
+        assert bool(nxt["metrics", "collision"].any()) == (gap < env.d_obs)
+        assert torch.equal(env.uav_speed_scale, torch.full((B, 1), scale))
+    env.reset()
+    assert torch.equal(env.uav_speed_scale, torch.ones(B, 1))  # a new episode flies the env's speed
+    with pytest.raises(ValueError, match=r"uav_speed_scale=.*-1.0.* is invalid; allowed: finite numbers >= 0"):
+        env.uav_speed_scale = torch.full((B, 1), -1.0)
+
+
 # ----------------------------------------------------------------------------- waypoints, arrival, episodes
 def test_arrived_uavs_hover_and_leave_the_checks():
     env = SwarmAvoidanceEnv(2, 0, batch_size=1, seed=3)

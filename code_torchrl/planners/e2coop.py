@@ -94,8 +94,9 @@ Deviations from the authors' code that remain with ``variant="authors"`` (and wh
 - the virtual centre moves one UAV step per step (``centre_step=None``); the authors'
   script moves it ``max(v, 5)`` in the first step and 5 m after it (it sets every
   non-avoiding UAV's step to 5 m in the first step, and the centre moves at their mean
-  step); ``centre_step=5`` gives that trail, but with the env's fixed UAV speed the UAVs
-  then fly ahead of their slots and turn back at the ±90° limit (see docs/results.md);
+  step); ``centre_step=5`` gives that trail, which fits only where the UAVs fly the authors'
+  per-UAV steps as well (``E2CoopAuthorsEpisode(steps="authors")`` on their test, see
+  docs/results.md): on the task every UAV flies one UAV step;
 - the virtual centre stops at the destination instead of oscillating around it, and the
   curvature grid index stops at 350 (the authors' bound of 360 reads outside the grid,
   which gives NaN costs that never win);
