@@ -79,7 +79,9 @@ Deviations from the authors' code that remain with ``variant="authors"`` (and wh
   code flies the arc itself, any heading, with ``ΔS = max(v_intruder, 5)``
   (``code_torchrl.envs.presets`` rebuilds their test with that step length);
 - the previous arc is rebuilt from the previous curvature so that its chord is the
-  heading actually flown (the flown path of the environment), not the planned arc;
+  heading actually flown (the flown path of the environment), not the planned arc, and
+  always with the length ``uav_speed · dt`` (where a scenario scales a UAV's step, e.g.
+  the authors' 5 m formation step before it starts avoiding, theirs reads the arc flown);
 - UAVs that do not avoid follow their pre-planned path to their target (the task), where
   the authors' fly toward the destination and, once past the intruder, back to their
   formation slot; the authors' UAV–UAV separation by an altitude PSO has no 2-D
