@@ -85,7 +85,8 @@ class Spawner:
         ws, rules = self.ws, self.rules
         return ((ws.arrived, 0.0), (ws.active, 1.0), (ws.turn_scale, rules.max_turn),
                 (ws.step_length, rules.uav_speed * rules.dt), (ws.present_uav, 1.0),
-                (ws.pair_penalty_uav, 0.0), (ws.wp_not_last, float(ws.n_waypoints > 1)))
+                (ws.pair_penalty_uav, 0.0), (ws.wp_not_last, float(ws.n_waypoints > 1)),
+                (ws.speed_scale, 1.0))  # a new episode flies the env's speed
 
     def _write_columns(self, t: dict[str, torch.Tensor], idx: torch.Tensor) -> None:
         """:meth:`write` for an index tensor: ``index_copy_`` / ``index_fill_`` along the batch

@@ -79,7 +79,9 @@ Deviations from the authors' code that remain with ``variant="authors"`` (and wh
   code flies the arc itself, any heading, with ``ΔS = max(v_intruder, 5)``
   (``code_torchrl.envs.presets`` rebuilds their test with that step length);
 - the previous arc is rebuilt from the previous curvature so that its chord is the
-  heading actually flown (the flown path of the environment), not the planned arc;
+  heading actually flown (the flown path of the environment), not the planned arc, and
+  always with the length ``uav_speed · dt`` (where a scenario scales a UAV's step, e.g.
+  the authors' 5 m formation step before it starts avoiding, theirs reads the arc flown);
 - UAVs that do not avoid follow their pre-planned path to their target (the task), where
   the authors' fly toward the destination and, once past the intruder, back to their
   formation slot; the authors' UAV–UAV separation by an altitude PSO has no 2-D
@@ -94,8 +96,9 @@ Deviations from the authors' code that remain with ``variant="authors"`` (and wh
 - the virtual centre moves one UAV step per step (``centre_step=None``); the authors'
   script moves it ``max(v, 5)`` in the first step and 5 m after it (it sets every
   non-avoiding UAV's step to 5 m in the first step, and the centre moves at their mean
-  step); ``centre_step=5`` gives that trail, but with the env's fixed UAV speed the UAVs
-  then fly ahead of their slots and turn back at the ±90° limit (see docs/results.md);
+  step); ``centre_step=5`` gives that trail, which fits only where the UAVs fly the authors'
+  per-UAV steps as well (``E2CoopAuthorsEpisode(steps="authors")`` on their test, see
+  docs/results.md): on the task every UAV flies one UAV step;
 - the virtual centre stops at the destination instead of oscillating around it, and the
   curvature grid index stops at 350 (the authors' bound of 360 reads outside the grid,
   which gives NaN costs that never win);
