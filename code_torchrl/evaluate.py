@@ -53,6 +53,7 @@ from code_torchrl.runfolder import remove_if_empty
 from code_torchrl.trained_actor import actor_spec
 
 SHIELD_PREFIX = "shield:"  # policies=[shield:PATH]: the checkpoint's actor through models.OneStepShield
+LAST_PREFIX = "last:"  # policies=[last:PATH]: the run's final actor instead of the one chosen on validation seeds
 
 PAPER_TABLE2 = {
     "E2Coop (paper)": {"reaction_s": "0.48 ± 0.05", "energy": "134.88 ± 8.3", "d_u2o": "38.70", "d_u2u": "40.31", "collision": "0"},
@@ -203,17 +204,25 @@ def build_policy(spec: str, cfg: Any) -> Policy:
             return make_planner(spec, **kwargs)
         except ImportError as err:
             raise EvalError(str(err)) from None
-    path, shielded = checkpoint_of(spec)
+    path, shielded, which = checkpoint_of(spec)
     config = check_checkpoint(path, cfg.env.n_uavs, cfg.env.n_obstacles)
-    name = config.get('algo', {}).get('name', 'actor') + ("+shield" if shielded else "")
+    name = config.get('algo', {}).get('name', 'actor') + ("+shield" if shielded else "") + ("@last" if which == "last" else "")
     return ActorPolicy.from_checkpoint(path, device=cfg.device, label=f"{name}:{path}",
                                        shield_buffer=cfg.shield_buffer if shielded else None,
-                                       swarm=(int(cfg.env.n_uavs), int(cfg.env.n_obstacles)))
+                                       swarm=(int(cfg.env.n_uavs), int(cfg.env.n_obstacles)), which=which)
 
 
-def checkpoint_of(spec: str) -> tuple[str, bool]:
-    """(checkpoint path, flown through the one-step shield) of a policy spec ``PATH`` or ``shield:PATH``."""
-    return (spec[len(SHIELD_PREFIX):], True) if spec.startswith(SHIELD_PREFIX) else (spec, False)
+def checkpoint_of(spec: str) -> tuple[str, bool, str]:
+    """(checkpoint path, flown through the one-step shield, ``"best"`` or ``"last"`` actor) of a policy
+    spec ``PATH`` with the prefixes ``shield:`` and ``last:`` in either order (``shield:last:PATH``)."""
+    shielded = last = False
+    while True:
+        if spec.startswith(SHIELD_PREFIX) and not shielded:
+            spec, shielded = spec[len(SHIELD_PREFIX):], True
+        elif spec.startswith(LAST_PREFIX) and not last:
+            spec, last = spec[len(LAST_PREFIX):], True
+        else:
+            return spec, shielded, "last" if last else "best"
 
 
 def check_policies(cfg: Any) -> None:

@@ -179,3 +179,26 @@ def test_a_shielded_checkpoint_is_its_own_row(tmp_path, checkpoints):
         run_evaluation(eval_cfg(tmp_path / "x", f"policies=[shield:{ckpt}]", "shield_buffer=-1", "episodes=2"))
     with pytest.raises(EvalError, match="neither a planner"):
         run_evaluation(eval_cfg(tmp_path / "y", f"policies=[shield:{tmp_path / 'nope.pt'}]", "episodes=2"))
+
+
+def test_last_flies_the_runs_final_actor_not_the_chosen_one(tmp_path, checkpoints):
+    import torch
+
+    from code_torchrl.checkpoint import load_checkpoint, save_checkpoint
+    from code_torchrl.evaluate import checkpoint_of
+    from code_torchrl.trained_actor import actor_weights
+
+    state = load_checkpoint(checkpoints["3u2o"])
+    final = actor_weights(state, "last")
+    state["best"] = {"actor": {key: value + 0.5 for key, value in final.items()}, "episode": 1, "score": 0.0}
+    ckpt = tmp_path / "chosen" / "checkpoint.pt"
+    ckpt.parent.mkdir()
+    save_checkpoint(ckpt, state)
+    assert checkpoint_of(f"shield:last:{ckpt}") == checkpoint_of(f"last:shield:{ckpt}") == (str(ckpt), True, "last")
+    assert checkpoint_of(str(ckpt)) == (str(ckpt), False, "best")
+    cfg = eval_cfg(tmp_path, f"policies=[{ckpt},last:{ckpt}]", "episodes=2", "batch_envs=2")
+    chosen, last = build_policy(str(ckpt), cfg), build_policy(f"last:{ckpt}", cfg)
+    assert last.name == f"code@last:{ckpt}" and chosen.name == f"code:{ckpt}"
+    for key, value in last.actor.state_dict().items():
+        assert torch.equal(value, final[key]) and torch.equal(chosen.actor.state_dict()[key], final[key] + 0.5)
+    assert set(run_evaluation(cfg)["results"]) == {f"code:{ckpt}", f"code@last:{ckpt}"}

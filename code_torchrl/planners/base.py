@@ -151,9 +151,11 @@ class ActorPolicy(Policy):
 
     @classmethod
     def from_checkpoint(cls, path: str, device: str = "cpu", label: str | None = None,
-                        shield_buffer: float | None = None, swarm: tuple[int, int] | None = None) -> "ActorPolicy":
-        """A checkpoint's actor; ``swarm=(n_uavs, n_obstacles)`` for another swarm (set encoder actors)."""
-        actor, config = load_actor(str(path), device=device, swarm=swarm)
+                        shield_buffer: float | None = None, swarm: tuple[int, int] | None = None,
+                        which: str = "best") -> "ActorPolicy":
+        """A checkpoint's actor (``which``: the one chosen on validation seeds or the ``"last"``);
+        ``swarm=(n_uavs, n_obstacles)`` for another swarm (set encoder actors)."""
+        actor, config = load_actor(str(path), device=device, which=which, swarm=swarm)
         return cls(actor, config, label=label, shield_buffer=shield_buffer)
 
     def bind(self, env: Any) -> "Policy":
