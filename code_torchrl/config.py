@@ -325,7 +325,8 @@ def validate(cfg: Any) -> None:
     _check(0.0 <= cfg.exploration.noise_correlation < 1.0, "exploration.noise_correlation",
            cfg.exploration.noise_correlation, "a float in [0, 1)")
     if not ALGORITHMS[cfg.algo.name].noise_exploration:
-        for key, neutral in (("agent_fraction", 1.0), ("noise_correlation", 0.0)):
+        for key in ("agent_fraction", "noise_correlation"):  # only their defaults, which change nothing
+            neutral = ExplorationConfig.__dataclass_fields__[key].default
             _check(cfg.exploration[key] == neutral, f"exploration.{key}", cfg.exploration[key],
                    f"{neutral} with algo={cfg.algo.name} (it explores by its own policy, not by exploration noise)")
     _check(cfg.train.collector_workers >= 0 and (cfg.train.collector_workers == 0 or cfg.train.num_envs % cfg.train.collector_workers == 0),

@@ -61,43 +61,34 @@ class Spawner:
         return {key: val[..., a:b] for key, val in pool.items()}
 
     def write(self, t: dict[str, torch.Tensor], idx) -> None:
-        """Start new episodes in the environments ``idx`` (a slice or an index tensor) from tables ``t``."""
-        if not isinstance(idx, slice):
-            self._write_columns(t, idx)
+        """Start new episodes in the environments ``idx`` (a slice or an index tensor) from tables ``t``.
+
+        An index tensor writes with ``index_copy_`` / ``index_fill_`` along the batch dimension
+        (the same values as indexed assignment, several times faster on small tables)."""
+        if isinstance(idx, slice):
+            for buf, val in self._tables(t):
+                buf[..., idx] = val
+            for buf, val in self._fills():
+                buf[..., idx] = val
             return
-        ws, rules = self.ws, self.rules
-        ws.uav_xy[..., idx] = t["uav_pos"]
-        ws.start[..., idx] = t["uav_pos"]
-        ws.heading_plus_pi_nb[:, idx] = t["heading_plus_pi"]
-        ws.waypoints[..., idx] = t["wp"]
-        ws.obstacle_xy[..., idx] = t["obs_pos"]
-        ws.obstacle_vel[..., idx] = t["ovel"]
-        ws.obstacle_disp[..., idx] = t["ovel"] * rules.dt
-        ws.state_obstacle_vel[..., idx] = t["ovel"] / rules.uav_speed
-        ws.current_wp[..., idx] = t["wp"][:, :1]
-        ws.target_xy[..., idx] = t["wp"][:, 0, :2]
-        ws.wp_index[:, idx] = 0
+        for buf, val in self._tables(t):
+            buf.index_copy_(buf.dim() - 1, idx, val)
         for buf, val in self._fills():
-            buf[..., idx] = val
+            buf.index_fill_(buf.dim() - 1, idx, val)
+
+    def _tables(self, t: dict[str, torch.Tensor]) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
+        """The batch-last tables a new episode takes from the drawn scenarios ``t``: (buffer, columns)."""
+        ws, rules = self.ws, self.rules
+        pos, wp, ovel = t["uav_pos"], t["wp"], t["ovel"]
+        return ((ws.uav_xy, pos), (ws.start, pos), (ws.heading_plus_pi_nb, t["heading_plus_pi"]),
+                (ws.waypoints, wp), (ws.obstacle_xy, t["obs_pos"]), (ws.obstacle_vel, ovel),
+                (ws.obstacle_disp, ovel * rules.dt), (ws.state_obstacle_vel, ovel / rules.uav_speed),
+                (ws.current_wp, wp[:, :1]), (ws.target_xy, wp[:, 0, :2]))
 
     def _fills(self) -> tuple[tuple[torch.Tensor, float], ...]:
         """The per-UAV tables a new episode sets to one value: (buffer, value)."""
         ws, rules = self.ws, self.rules
-        return ((ws.arrived, 0.0), (ws.active, 1.0), (ws.turn_scale, rules.max_turn),
+        return ((ws.wp_index, 0), (ws.arrived, 0.0), (ws.active, 1.0), (ws.turn_scale, rules.max_turn),
                 (ws.step_length, rules.uav_speed * rules.dt), (ws.present_uav, 1.0),
                 (ws.pair_penalty_uav, 0.0), (ws.wp_not_last, float(ws.n_waypoints > 1)),
                 (ws.speed_scale, 1.0))  # a new episode flies the env's speed
-
-    def _write_columns(self, t: dict[str, torch.Tensor], idx: torch.Tensor) -> None:
-        """:meth:`write` for an index tensor: ``index_copy_`` / ``index_fill_`` along the batch
-        dimension (the same values as indexed assignment, several times faster on small tables)."""
-        ws, rules = self.ws, self.rules
-        pos, wp, ovel = t["uav_pos"], t["wp"], t["ovel"]
-        for buf, val in ((ws.uav_xy, pos), (ws.start, pos), (ws.heading_plus_pi_nb, t["heading_plus_pi"]),
-                         (ws.waypoints, wp), (ws.obstacle_xy, t["obs_pos"]), (ws.obstacle_vel, ovel),
-                         (ws.obstacle_disp, ovel * rules.dt), (ws.state_obstacle_vel, ovel / rules.uav_speed),
-                         (ws.current_wp, wp[:, :1]), (ws.target_xy, wp[:, 0, :2])):
-            buf.index_copy_(buf.dim() - 1, idx, val)
-        ws.wp_index.index_fill_(1, idx, 0)
-        for buf, val in self._fills():
-            buf.index_fill_(buf.dim() - 1, idx, val)

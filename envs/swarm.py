@@ -223,14 +223,11 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
                           else val.index_fill(0, idx, 0))
                     for key, val in self._metric.items()
                 }
-        if full:
-            self._kernel.prepare_observation()
-            obs, visible, state = self._kernel.observe(self._metric["steps"])
-        elif self._reset_observer.worthwhile(idx.numel()):
+        if not full and self._reset_observer.worthwhile(idx.numel()):
             # only the reset rows are used (TorchRL keeps the others from the step): observe just those
             self._kernel.prepare_headings()
             obs, visible, state = self._reset_observer.observe(idx, self._metric["steps"])
-        elif idx.numel():
+        elif full or idx.numel():
             self._kernel.prepare_observation()
             obs, visible, state = self._kernel.observe(self._metric["steps"])
         else:

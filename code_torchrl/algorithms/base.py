@@ -52,11 +52,6 @@ class ExplorationConfig:
     # > 0: each UAV's noise is an AR(1) process over the episode with this coefficient
     noise_correlation: float = 0.0
 
-    @property
-    def paper_form(self) -> bool:
-        """Whether the noise is the paper's: every UAV, independent per step."""
-        return self.agent_fraction == 1.0 and self.noise_correlation == 0.0
-
 
 @dataclass(frozen=True)
 class TaskSpec:

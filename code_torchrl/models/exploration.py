@@ -113,35 +113,35 @@ class EpsilonMixExploration(AnnealedEpsilon):
         self._noise: torch.Tensor | None = None  # the previous step's noise (noise_correlation > 0)
         self._explorers: torch.Tensor | None = None  # the UAVs exploring this episode (agent_fraction < 1)
 
-    def _episode_starts(self, tensordict: TensorDictBase, loc: torch.Tensor, state: torch.Tensor | None) -> torch.Tensor:
-        """``[*B, 1, 1]``: true where an environment begins an episode (or has no state yet)."""
-        lead = loc.shape[:-2]
-        if state is None or state.shape != loc.shape:
-            return torch.ones((*lead, 1, 1), dtype=torch.bool, device=loc.device)
+    def _episode_starts(self, tensordict: TensorDictBase, loc: torch.Tensor) -> torch.Tensor:
+        """``[*B, 1, 1]``: true where an environment begins an episode (everywhere without ``is_init_key``)."""
         is_init = tensordict.get(self.is_init_key, None)
         if is_init is None:
-            return torch.ones((*lead, 1, 1), dtype=torch.bool, device=loc.device)
-        return is_init.to(torch.bool).reshape(*lead, -1)[..., :1].unsqueeze(-1)
+            return torch.ones((*loc.shape[:-2], 1, 1), dtype=torch.bool, device=loc.device)
+        return is_init.to(torch.bool).reshape(*loc.shape[:-2], -1)[..., :1].unsqueeze(-1)
+
+    @staticmethod
+    def _stale(state: torch.Tensor | None, loc: torch.Tensor) -> bool:
+        """Whether the kept state belongs to no environment of this batch (none yet, or another batch shape)."""
+        return state is None or state.shape != loc.shape
 
     def _draw_noise(self, tensordict: TensorDictBase, loc: torch.Tensor) -> torch.Tensor:
         fresh = torch.randn_like(loc) * self.noise_std
         if self.noise_correlation == 0.0:
             return fresh
-        rho = self.noise_correlation
-        starts = self._episode_starts(tensordict, loc, self._noise)
-        noise = fresh if self._noise is None or self._noise.shape != loc.shape else \
-            torch.where(starts, fresh, rho * self._noise + math.sqrt(1.0 - rho * rho) * fresh)
-        self._noise = noise
-        return noise
+        if not self._stale(self._noise, loc):
+            rho = self.noise_correlation
+            fresh = torch.where(self._episode_starts(tensordict, loc), fresh,
+                                rho * self._noise + math.sqrt(1.0 - rho * rho) * fresh)
+        self._noise = fresh
+        return fresh
 
     def _explorer_mask(self, tensordict: TensorDictBase, loc: torch.Tensor) -> torch.Tensor:
-        drawn = torch.rand(loc.shape[:-1], device=loc.device).unsqueeze(-1) < self.agent_fraction
-        drawn = drawn.expand_as(loc)
-        starts = self._episode_starts(tensordict, loc, self._explorers)
-        mask = drawn if self._explorers is None or self._explorers.shape != loc.shape else \
-            torch.where(starts, drawn, self._explorers)
-        self._explorers = mask
-        return mask
+        drawn = (torch.rand(loc.shape[:-1], device=loc.device).unsqueeze(-1) < self.agent_fraction).expand_as(loc)
+        if not self._stale(self._explorers, loc):
+            drawn = torch.where(self._episode_starts(tensordict, loc), drawn, self._explorers)
+        self._explorers = drawn
+        return drawn
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loc = tensordict.get(self.loc_key)
