@@ -96,6 +96,8 @@ class TrainConfig:
     # action is replaced when its next step would come within the safety distance + shield_buffer
     shield: bool = False
     shield_buffer: float = 1.0  # metres
+    # turns of each sensed UAV the shield checks (1: it keeps its velocity; k > 1: the worst of k)
+    shield_other_turns: int = 1
     # a code-train checkpoint whose networks (actor, critics, targets, as its run ended) start this
     # run, with fresh optimisers and an empty replay buffer: a curriculum stage, a fine-tuning
     init_from: str = ""
@@ -222,7 +224,8 @@ def config_diff(saved: Any, requested: Any) -> list[str]:
 # code did before it existed: at that value a key stays out of the hash, so rerunning a sweep
 # made before it finds its finished runs. A key added later goes here with its neutral value.
 HASH_NEUTRAL: dict[str, Any] = {"algo.policy_delay": 1, "algo.buffer_steps": 0, "train.init_from": "",
-                                 "exploration.agent_fraction": 1.0, "exploration.noise_correlation": 0.0}
+                                 "exploration.agent_fraction": 1.0, "exploration.noise_correlation": 0.0,
+                                 "train.shield_other_turns": 1}
 
 
 def config_hash(cfg: Any) -> str:
@@ -332,6 +335,7 @@ def validate(cfg: Any) -> None:
     _check(cfg.train.collector_workers >= 0 and (cfg.train.collector_workers == 0 or cfg.train.num_envs % cfg.train.collector_workers == 0),
            "train.collector_workers", cfg.train.collector_workers, ">= 0 and dividing train.num_envs")
     _check(cfg.train.shield_buffer >= 0.0, "train.shield_buffer", cfg.train.shield_buffer, "a float >= 0 (metres)")
+    _check(cfg.train.shield_other_turns >= 1, "train.shield_other_turns", cfg.train.shield_other_turns, "an int >= 1")
     _check(cfg.train.safety_margin >= 0.0, "train.safety_margin", cfg.train.safety_margin, "a float >= 0 (metres)")
     _check(cfg.train.warmup_episodes >= 0, "train.warmup_episodes", cfg.train.warmup_episodes, ">= 0")
     _check(cfg.train.time_budget_s >= 0, "train.time_budget_s", cfg.train.time_budget_s, ">= 0 (0 = no limit)")

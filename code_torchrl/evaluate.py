@@ -121,6 +121,8 @@ class EvalConfig:
     policies: list[str] = field(default_factory=lambda: ["e2coop", "orca", "apf", "straight"])
     # metres beyond the safety distances that a ``shield:PATH`` policy keeps (models.OneStepShield)
     shield_buffer: float = 1.0
+    # turns of each sensed UAV that the shield checks (1: it keeps its velocity; k > 1: the worst of k)
+    shield_other_turns: int = 1
     planners: PlannerConfigs = field(default_factory=PlannerConfigs)
     reward: str = "ave"
     episodes: int = 100
@@ -141,6 +143,7 @@ class FigureConfig:
     seed: int = 20_240_000
     times: list[float] = field(default_factory=lambda: [5.0, 10.0, 15.0])
     shield_buffer: float = 1.0  # as code-eval's, for ``shield:PATH`` policies
+    shield_other_turns: int = 1  # as code-eval's
     gif: bool = True
     fps: int = 4
     zoom: bool = True
@@ -209,6 +212,7 @@ def build_policy(spec: str, cfg: Any) -> Policy:
     name = config.get('algo', {}).get('name', 'actor') + ("+shield" if shielded else "") + ("@last" if which == "last" else "")
     return ActorPolicy.from_checkpoint(path, device=cfg.device, label=f"{name}:{path}",
                                        shield_buffer=cfg.shield_buffer if shielded else None,
+                                       shield_other_turns=int(cfg.shield_other_turns),
                                        swarm=(int(cfg.env.n_uavs), int(cfg.env.n_obstacles)), which=which)
 
 
@@ -239,6 +243,8 @@ def check_policies(cfg: Any) -> None:
                 raise EvalError("policy 'orca' needs the RVO2 library: pip install -c constraints.txt -e '.[orca]'") from None
     if not cfg.shield_buffer >= 0:
         raise EvalError(f"shield_buffer={cfg.shield_buffer} is invalid; allowed: metres >= 0")
+    if not (isinstance(cfg.shield_other_turns, int) and cfg.shield_other_turns >= 1):
+        raise EvalError(f"shield_other_turns={cfg.shield_other_turns} is invalid; allowed: an int >= 1")
     if cfg.episodes < 1 or cfg.batch_envs < 1 or cfg.threads < 1:
         raise EvalError(f"episodes={cfg.episodes}, batch_envs={cfg.batch_envs}, threads={cfg.threads}: all must be >= 1")
 

@@ -133,28 +133,32 @@ def run_onnx(session, observation, hidden) -> tuple[np.ndarray, np.ndarray]:
     return action, new_h
 
 
-def checkpoint_shield(config: dict, buffer: float | None = None) -> OneStepShield:
+def checkpoint_shield(config: dict, buffer: float | None = None, other_turns: int | None = None) -> OneStepShield:
     """The one-step shield of a run's task (its rules from a one-environment build of the saved config);
-    ``buffer``: metres beyond the safety distances (default: the run's ``train.shield_buffer``)."""
+    ``buffer``: metres beyond the safety distances, ``other_turns``: turns of each sensed UAV checked
+    (defaults: the run's ``train.shield_buffer`` and ``train.shield_other_turns``)."""
     cfg = saved_config(config)
     buffer = cfg.train.shield_buffer if buffer is None else buffer
-    return OneStepShield.for_env(make_env(cfg, 1, 0), buffer=float(buffer)).eval()
+    other_turns = cfg.train.shield_other_turns if other_turns is None else other_turns
+    return OneStepShield.for_env(make_env(cfg, 1, 0), buffer=float(buffer), other_turns=int(other_turns)).eval()
 
 
 def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, shield: bool | None = None,
-                      shield_buffer: float | None = None) -> dict[str, Path]:
+                      shield_buffer: float | None = None, shield_other_turns: int | None = None) -> dict[str, Path]:
     """Load a checkpoint's actor and write ``actor.pt`` (TorchScript), ``actor.onnx`` and ``export.json``.
 
     ``shield``: put the one-step shield after the actor (default: as the run was trained,
-    ``train.shield``); ``shield_buffer``: its buffer in metres (default: the run's).
+    ``train.shield``); ``shield_buffer``: its buffer in metres, ``shield_other_turns``: the turns of
+    each sensed UAV it checks (defaults: the run's).
     """
     actor, config = load_actor(str(checkpoint))
     trained_shielded = bool(config.get("train", {}).get("shield", False))
     use_shield = trained_shielded if shield is None else bool(shield)
-    if shield_buffer is not None and not use_shield:
-        raise ValueError(f"shield_buffer={shield_buffer} given without the shield; add --shield "
-                         f"(this run was trained {'with' if trained_shielded else 'without'} it)")
-    guard = checkpoint_shield(config, shield_buffer) if use_shield else None
+    for name, value in (("shield_buffer", shield_buffer), ("shield_other_turns", shield_other_turns)):
+        if value is not None and not use_shield:
+            raise ValueError(f"{name}={value} given without the shield; add --shield "
+                             f"(this run was trained {'with' if trained_shielded else 'without'} it)")
+    guard = checkpoint_shield(config, shield_buffer, shield_other_turns) if use_shield else None
     out = Path(out_dir)
     written = {"torchscript": export_torchscript(actor, out / "actor.pt", shield=guard),
                "onnx": export_onnx(actor, out / "actor.onnx", shield=guard)}
@@ -162,6 +166,7 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path, shield: bool 
                 "actor_encoder": "set" if actor.any_rows else "flat", "n_uavs": int(actor.n_agents),
                 "hidden_size": int(actor.hidden_size), "shield": use_shield,
                 "shield_buffer": guard.buffer if guard is not None else None,
+                "shield_other_turns": guard.other_turns if guard is not None else None,
                 "trained_with_shield": trained_shielded}
     written["manifest"] = out / "export.json"
     written["manifest"].write_text(json.dumps(manifest, indent=1) + "\n")
@@ -176,9 +181,12 @@ def main(argv: list[str] | None = None) -> None:
                         help="the one-step safety shield after the actor (default: as the run was trained)")
     parser.add_argument("--shield-buffer", type=float, default=None,
                         help="metres beyond the safety distances that the shield keeps (default: the run's)")
+    parser.add_argument("--shield-other-turns", type=int, default=None,
+                        help="turns of each sensed UAV that the shield checks (default: the run's)")
     args = parser.parse_args(argv)
     try:
-        written = export_checkpoint(args.checkpoint, args.out_dir, args.shield, args.shield_buffer)
+        written = export_checkpoint(args.checkpoint, args.out_dir, args.shield, args.shield_buffer,
+                                    args.shield_other_turns)
     except (FileNotFoundError, ValueError) as err:
         print(f"code-export: error: {err}", file=sys.stderr)
         sys.exit(2)

@@ -185,7 +185,7 @@ def make_figures(cfg: Any) -> dict[str, str]:
     """Record every policy of ``cfg`` on the scenario of ``cfg.seed`` and write the PNG (and GIF)."""
     probe = type("C", (), {})()
     probe.policies, probe.env, probe.episodes, probe.batch_envs, probe.threads = cfg.policies, cfg.env, 1, 1, cfg.threads
-    probe.shield_buffer = cfg.shield_buffer
+    probe.shield_buffer, probe.shield_other_turns = cfg.shield_buffer, cfg.shield_other_turns
     check_policies(probe)
     torch.set_num_threads(int(cfg.threads))
     out = Path(cfg.out_dir)

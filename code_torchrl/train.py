@@ -152,7 +152,8 @@ class Trainer:
                 raise ConfigError(f"train.shield=true needs a continuous actor; algo={cfg.algo.name} picks heading "
                                   "bins (its loss reads the bin it sampled)")
             # the task's distances, not train.safety_margin's widened ones
-            self.learner.shield(OneStepShield.for_env(self.val_env, buffer=cfg.train.shield_buffer))
+            self.learner.shield(OneStepShield.for_env(self.val_env, buffer=cfg.train.shield_buffer,
+                                                      other_turns=cfg.train.shield_other_turns))
         self.buffer = None if self.learner.on_policy else make_replay_buffer(
             cfg.algo.buffer_episodes, cfg.algo.buffer_steps, cfg.env.max_steps, cfg.algo.batch_episodes,
             keys=self.learner.loss.in_keys, device=cfg.device)

@@ -177,6 +177,9 @@ def test_a_shielded_checkpoint_is_its_own_row(tmp_path, checkpoints):
     assert set(out["results"]) == {f"code:{ckpt}", f"code+shield:{ckpt}"}
     with pytest.raises(EvalError, match="shield_buffer=-1.0 is invalid"):
         run_evaluation(eval_cfg(tmp_path / "x", f"policies=[shield:{ckpt}]", "shield_buffer=-1", "episodes=2"))
+    with pytest.raises(EvalError, match="shield_other_turns=0 is invalid"):
+        run_evaluation(eval_cfg(tmp_path / "z", f"policies=[shield:{ckpt}]", "shield_other_turns=0", "episodes=2"))
+    assert build_policy(f"shield:{ckpt}", eval_cfg(tmp_path / "w", "shield_other_turns=5")).shield_other_turns == 5
     with pytest.raises(EvalError, match="neither a planner"):
         run_evaluation(eval_cfg(tmp_path / "y", f"policies=[shield:{tmp_path / 'nope.pt'}]", "episodes=2"))
 

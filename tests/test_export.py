@@ -129,5 +129,21 @@ def test_export_shield_options(tmp_path):
     assert manifest["shield"] and manifest["shield_buffer"] == 0.5
     with pytest.raises(ValueError, match="shield_buffer=0.5 given without the shield"):
         export_checkpoint(plain, tmp_path / "d", shield_buffer=0.5)
+    with pytest.raises(ValueError, match="shield_other_turns=5 given without the shield"):
+        export_checkpoint(plain, tmp_path / "d", shield_other_turns=5)
+    # the worst-turn check of the other UAVs exports as well: the traced step equals the eager one
+    written = export_checkpoint(ckpt, tmp_path / "f", shield_other_turns=5)
+    assert json.loads(written["manifest"].read_text())["shield_other_turns"] == 5
+    actor, config = load_actor(str(ckpt))
+    shield = checkpoint_shield(config, other_turns=5)
+    obs = _observations(actor.obs_shape[0])[:, 0, 0] * 0.3
+    h = torch.zeros(B, actor.hidden_size)
+    with torch.no_grad():
+        a_ref, _ = OnboardActor(actor).eval()(obs, h)
+        a_ref, overridden = shield.correct(obs, a_ref)
+        a_ts, _ = load_torchscript(written["torchscript"])(obs, h)
+    torch.testing.assert_close(a_ts, a_ref, atol=TOL, rtol=0)
+    a_ort, _ = run_onnx(onnx_session(written["onnx"]), obs.numpy(), np.zeros((B, actor.hidden_size), np.float32))
+    torch.testing.assert_close(torch.from_numpy(a_ort), a_ref, atol=TOL, rtol=0)
     with pytest.raises(ValueError, match="buffer=-1.0 is invalid"):
         export_checkpoint(plain, tmp_path / "e", shield=True, shield_buffer=-1.0)

@@ -59,18 +59,46 @@ def test_the_shield_turns_as_little_as_it_can():
     assert torch.equal(out.abs()[changed & has_safe], nearest[changed & has_safe])
 
 
+def test_other_turns_checks_the_worst_turn_of_each_sensed_uav():
+    # two UAVs that sense each other, no obstacle: the margin is the nearest swept approach over the other's turns
+    env = SwarmAvoidanceEnv(n_uavs=2, n_obstacles=0, fov_deg=360.0, sensing_range=1000.0, batch_size=[1])
+    rules, k = env.rules, 5
+    state = random_state(rules, 2, 0, 2, 256, torch.Generator().manual_seed(3))
+    state.arrived[:] = False
+    observation = rules.observe(state).observation
+    candidates = torch.linspace(-1.0, 1.0, 7).expand(256, 2, 7)
+    margin = OneStepShield(rules, 2, 0, other_turns=k).margins(observation, candidates)  # [B, 2, 7]
+    active = torch.ones(256, 1, dtype=torch.bool)
+    expected = torch.full((256, 2, 7), torch.inf)
+    for ego, other in ((0, 1), (1, 0)):
+        for j, a in enumerate(candidates[0, 0]):
+            _, _, v_ego = rules._fly(state.uav_heading[:, ego:ego + 1], a.expand(256, 1), active)
+            for t in torch.linspace(-1.0, 1.0, k):
+                _, _, v_other = rules._fly(state.uav_heading[:, other:other + 1], t.expand(256, 1), active)
+                d = rules.swept(state.uav_pos[:, ego], v_ego[:, 0], state.uav_pos[:, other], v_other[:, 0])
+                expected[:, ego, j] = torch.minimum(expected[:, ego, j], d - rules.d_v2v)
+    assert torch.allclose(margin, expected, atol=1e-3)
+    straight = OneStepShield(rules, 2, 0).margins(observation, candidates)
+    assert bool((margin <= straight + 1e-4).all()) and bool((margin < straight - 1e-2).any())
+
+
 def test_bad_shield_settings_are_one_line_errors(tmp_path):
     env = SwarmAvoidanceEnv(n_uavs=2, n_obstacles=1, batch_size=[1])
     with pytest.raises(ValueError, match="candidates=1 is invalid"):
         OneStepShield(env.rules, 2, 1, candidates=1)
     with pytest.raises(ValueError, match="buffer=-1.0 is invalid"):
         OneStepShield(env.rules, 2, 1, buffer=-1.0)
+    with pytest.raises(ValueError, match="other_turns=0 is invalid"):
+        OneStepShield(env.rules, 2, 1, other_turns=0)
     with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
         cfg = compose("config", overrides=["train.shield_buffer=-2"])
+        turns = compose("config", overrides=["train.shield_other_turns=0"])
         coma = compose("config", overrides=["algo=coma", "train.shield=true", f"run_dir={tmp_path}",
                                             "train.num_envs=2", "train.eval_episodes=2"])
     with pytest.raises(ConfigError, match="train.shield_buffer=-2.0 is invalid"):
         validate(cfg)
+    with pytest.raises(ConfigError, match="train.shield_other_turns=0 is invalid"):
+        validate(turns)
     with pytest.raises(ConfigError, match="train.shield=true needs a continuous actor; algo=coma"):
         Trainer(coma)
 
@@ -87,9 +115,10 @@ def test_a_shielded_run_collects_and_evaluates_through_the_shield(tmp_path):
 
 def test_code_eval_flies_a_checkpoint_through_the_shield(tmp_path):
     ckpt = write_untrained_checkpoint(tmp_path / "checkpoint.pt", env="3u2o")
-    policy = ActorPolicy.from_checkpoint(str(ckpt), shield_buffer=2.0)
+    policy = ActorPolicy.from_checkpoint(str(ckpt), shield_buffer=2.0, shield_other_turns=3)
     assert policy.needs_env
     env = SwarmAvoidanceEnv(n_uavs=3, n_obstacles=2, batch_size=[4])
     policy.bind(env)
     assert isinstance(policy.module[-1], OneStepShield) and policy.module[-1].buffer == 2.0
+    assert policy.module[-1].other_turns == 3
     assert not ActorPolicy.from_checkpoint(str(ckpt)).needs_env

@@ -10,6 +10,9 @@ unless that action's swept path of the coming step comes within the safety dista
 that keeps the distance (or, if none does, the one that keeps the most). It is decentralised
 like the actor: a UAV uses only its own observation and assumes that every sensed object
 keeps its observed velocity for the step (exact for the obstacles; the other UAVs may turn).
+With ``other_turns=k > 1`` each sensed UAV is instead assumed to make the worst of ``k``
+turns spread over its whole turning range: in a dense swarm two shielded UAVs can turn into
+each other in the same step, which the constant-velocity check cannot see.
 Written by hand because it is the task's swept-distance rule (``TaskRules.swept``) applied
 to one UAV's observation; no library offers it. The rules come from the env, so the
 networks' layer imports nothing of the project.
@@ -29,30 +32,45 @@ class OneStepShield(TensorDictModuleBase):
 
     ``rules``: the env's :class:`~code_torchrl.envs.TaskRules` (speeds, distances, ranges);
     ``candidates``: how many turns from full left to full right are checked besides the
-    actor's; ``buffer``: metres kept beyond ``d_v2v`` / ``d_obs``. After a call,
-    ``last_overridden`` counts the UAV decisions the shield changed.
+    actor's; ``buffer``: metres kept beyond ``d_v2v`` / ``d_obs``; ``other_turns``: turns of each
+    sensed UAV checked (1: it keeps its velocity; ``k > 1``: ``k`` turns from full left to full
+    right, the nearest approach counts). After a call, ``last_overridden`` counts the UAV
+    decisions the shield changed.
     """
 
-    def __init__(self, rules, n_agents: int, n_obstacles: int, *, candidates: int = 21, buffer: float = 1.0):
+    def __init__(self, rules, n_agents: int, n_obstacles: int, *, candidates: int = 21, buffer: float = 1.0,
+                 other_turns: int = 1):
         super().__init__()
         if not isinstance(candidates, int) or candidates < 2:
             raise ValueError(f"candidates={candidates!r} is invalid; allowed: an int >= 2")
         if not buffer >= 0.0:
             raise ValueError(f"buffer={buffer!r} is invalid; allowed: metres >= 0")
-        self.rules, self.buffer = rules, float(buffer)
+        if not isinstance(other_turns, int) or other_turns < 1:
+            raise ValueError(f"other_turns={other_turns!r} is invalid; allowed: an int >= 1")
+        self.rules, self.buffer, self.n_others = rules, float(buffer), int(n_agents) - 1
         self.in_keys = [("agents", "observation"), ("agents", "action")]
         self.out_keys = [("agents", "action")]
         safe = [rules.d_v2v] * (int(n_agents) - 1) + [rules.d_obs] * int(n_obstacles)
         self.register_buffer("safe_distance", torch.tensor(safe))  # per sensed row after the ego's
         self.register_buffer("turns", torch.linspace(-1.0, 1.0, candidates))
+        # rotations [k, 2, 2] of a sensed UAV's velocity by its possible turns (the identity alone for k = 1)
+        angles = torch.linspace(-1.0, 1.0, other_turns) * rules.max_turn if other_turns > 1 else torch.zeros(1)
+        cos, sin = angles.cos(), angles.sin()
+        self.register_buffer("other_rotations", torch.stack([torch.stack([cos, -sin], -1),
+                                                             torch.stack([sin, cos], -1)], -2))
         self.last_overridden = 0
 
     @classmethod
-    def for_env(cls, env, buffer: float = 1.0, candidates: int = 21) -> "OneStepShield":
+    def for_env(cls, env, buffer: float = 1.0, candidates: int = 21, other_turns: int = 1) -> "OneStepShield":
         """The shield of a swarm env's task (a ``SwarmAvoidanceEnv``, bare or under transforms): its
         rules and its numbers of UAVs and obstacles."""
         base = getattr(env, "base_env", env)
-        return cls(base.rules, base.n_uavs, base.n_obstacles, candidates=candidates, buffer=buffer)
+        return cls(base.rules, base.n_uavs, base.n_obstacles, candidates=candidates, buffer=buffer,
+                   other_turns=other_turns)
+
+    @property
+    def other_turns(self) -> int:
+        return self.other_rotations.shape[0]
 
     def margins(self, observation: torch.Tensor, turns: torch.Tensor) -> torch.Tensor:
         """[*, n, K]: for each UAV and candidate action ``turns`` [*, n, K], the smallest swept distance
@@ -69,6 +87,12 @@ class OneStepShield(TensorDictModuleBase):
         object_velocity = rows[..., 1, :] * rules.uav_speed
         d = rules.swept(torch.zeros_like(relative[..., :1, None, :]), velocity.unsqueeze(-2),
                         relative.unsqueeze(-3), object_velocity.unsqueeze(-3))  # [*, n, K, V - 1]
+        if self.other_turns > 1 and self.n_others > 0:
+            u = slice(0, self.n_others)  # the sensed UAVs' rows come first
+            turned = (self.other_rotations @ object_velocity[..., u, None, :, None]).squeeze(-1)  # [*, n, n-1, k, 2]
+            d_uu = rules.swept(torch.zeros_like(relative[..., :1, None, None, :]), velocity[..., None, None, :],
+                               relative[..., u, None, :].unsqueeze(-4), turned.unsqueeze(-4))  # [*, n, K, n-1, k]
+            d = torch.cat([d_uu.amin(-1), d[..., self.n_others:]], -1)
         d = torch.where(sensed.unsqueeze(-2), d - self.safe_distance, torch.inf)
         return d.amin(-1)
 

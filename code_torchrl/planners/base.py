@@ -136,7 +136,7 @@ class ActorPolicy(Policy):
     name = "actor"
 
     def __init__(self, actor: GRUActor, config: dict | None = None, label: str | None = None,
-                 shield_buffer: float | None = None) -> None:
+                 shield_buffer: float | None = None, shield_other_turns: int = 1) -> None:
         super().__init__()
         self.actor = actor
         self.config = config or {}
@@ -146,22 +146,22 @@ class ActorPolicy(Policy):
         if label:
             self.name = label
         # with a buffer, the actor flies through models.OneStepShield, built from the bound env's rules
-        self.shield_buffer = shield_buffer
+        self.shield_buffer, self.shield_other_turns = shield_buffer, int(shield_other_turns)
         self.needs_env = shield_buffer is not None
 
     @classmethod
     def from_checkpoint(cls, path: str, device: str = "cpu", label: str | None = None,
                         shield_buffer: float | None = None, swarm: tuple[int, int] | None = None,
-                        which: str = "best") -> "ActorPolicy":
+                        which: str = "best", shield_other_turns: int = 1) -> "ActorPolicy":
         """A checkpoint's actor (``which``: the one chosen on validation seeds or the ``"last"``);
         ``swarm=(n_uavs, n_obstacles)`` for another swarm (set encoder actors)."""
         actor, config = load_actor(str(path), device=device, which=which, swarm=swarm)
-        return cls(actor, config, label=label, shield_buffer=shield_buffer)
+        return cls(actor, config, label=label, shield_buffer=shield_buffer, shield_other_turns=shield_other_turns)
 
     def bind(self, env: Any) -> "Policy":
         super().bind(env)
         if self.shield_buffer is not None:
-            shield = OneStepShield.for_env(self.env, buffer=self.shield_buffer)
+            shield = OneStepShield.for_env(self.env, buffer=self.shield_buffer, other_turns=self.shield_other_turns)
             self.module = TensorDictSequential(make_policy(self.actor), shield)
         return self
 
