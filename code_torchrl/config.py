@@ -222,7 +222,8 @@ def config_diff(saved: Any, requested: Any) -> list[str]:
 # code did before it existed: at that value a key stays out of the hash, so rerunning a sweep
 # made before it finds its finished runs. A key added later goes here with its neutral value.
 HASH_NEUTRAL: dict[str, Any] = {"algo.policy_delay": 1, "algo.buffer_steps": 0, "train.init_from": "",
-                                 "exploration.agent_fraction": 1.0, "exploration.noise_correlation": 0.0}
+                                 "exploration.agent_fraction": 1.0, "exploration.noise_correlation": 0.0,
+                                 "algo.critic_own_action": "heads"}
 
 
 def config_hash(cfg: Any) -> str:

@@ -8,7 +8,7 @@ from torchrl.objectives import HardUpdate
 
 from code_torchrl.errors import check
 from code_torchrl.losses import ComaLoss
-from code_torchrl.models import ActorSpec, CategoricalExploration, ComaCritic, build_actor
+from code_torchrl.models import COMA_OWN_ACTIONS, ActorSpec, CategoricalExploration, ComaCritic, build_actor
 
 from .base import AlgoConfig, ExplorationConfig, TaskSpec, register_algorithm
 from .learner import Learner
@@ -36,6 +36,9 @@ class ComaConfig(AlgoConfig):
     entropy_coef: float = 0.0
     # actor steps per collected batch: more would reuse its on-policy samples unweighted
     actor_updates: int = 1
+    # how the critic takes the agent's own bin (models.ComaCritic): "heads" = one output per bin
+    # (pymarl's critic); "input" = the bin's heading as an input, one critic evaluated at every bin
+    critic_own_action: str = "heads"
 
     on_policy: ClassVar[bool] = True
     noise_exploration: ClassVar[bool] = False
@@ -46,6 +49,8 @@ class ComaConfig(AlgoConfig):
         check(0.0 <= self.td_lambda <= 1.0, "algo.td_lambda", self.td_lambda, "[0, 1]")
         check(self.target_update_every >= 1, "algo.target_update_every", self.target_update_every, ">= 1")
         check(self.actor_updates >= 1, "algo.actor_updates", self.actor_updates, "an int >= 1")
+        check(self.critic_own_action in COMA_OWN_ACTIONS, "algo.critic_own_action", self.critic_own_action,
+              " | ".join(COMA_OWN_ACTIONS))
 
     def actor_spec(self, task: TaskSpec) -> ActorSpec:
         return ActorSpec(obs_shape=task.obs_shape, n_agents=task.n_agents, hidden=self.hidden,
@@ -56,7 +61,7 @@ class ComaConfig(AlgoConfig):
         explore = CategoricalExploration(actor.bins, eps_init=exploration.eps_start, eps_end=exploration.eps_end,
                                          annealing_episodes=exploration.anneal_episodes, logits_key=actor.out_key)
         critic = ComaCritic(task.n_agents, task.obs_dim, task.state_dim, self.n_bins, hidden_size=self.critic_hidden,
-                            features=self.critic_input(task))
+                            features=self.critic_input(task), own_action=self.critic_own_action)
         loss = ComaLoss(actor, critic, n_agents=task.n_agents, n_bins=self.n_bins, gamma=self.gamma,
                         td_lambda=self.td_lambda, entropy_coef=self.entropy_coef)
         # TorchRL's HardUpdate copies on every (interval + 1)-th step

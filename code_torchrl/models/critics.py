@@ -17,6 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .actors import heading_bins
+
 __all__ = [
     "BranchCritic",
     "CentralCritic",
@@ -24,6 +26,7 @@ __all__ = [
     "AgentCritic",
     "ShapleyCritic",
     "ComaCritic",
+    "COMA_OWN_ACTIONS",
     "StateValueCritic",
     "AgentValueCritic",
     "per_agent_features",
@@ -294,6 +297,10 @@ class ShapleyCritic(BranchCritic):
         return self.branches_forward(*self._with_state(state, bool(self.state_dim), [observation, torch.cat([a, m, ag], -1)]))
 
 
+#: how :class:`ComaCritic` represents agent ``i``'s own bin (``algo.critic_own_action``)
+COMA_OWN_ACTIONS = ("heads", "input")
+
+
 class ComaCritic(BranchCritic):
     """COMA's critic ``Q_i(s, o, u_{-i}, .)``: one value per bin of agent ``i``.
 
@@ -301,16 +308,35 @@ class ComaCritic(BranchCritic):
     -> [*, U]``; :meth:`action_inputs` builds ``others`` (every agent's one-hot bin, agent
     ``i``'s own row zeroed) and ``agent`` for all agents at once; ``features`` maps each
     agent's part of the joint observation first.
+
+    ``own_action`` says how agent ``i``'s own bin enters:
+
+    * ``"heads"`` (pymarl's COMA critic): one output per bin. Each output is regressed only on
+      the steps that took its bin (about ``1 / U`` of them), so on small on-policy batches every
+      bin's level carries its own sampling error, shared by all states; the advantage passes
+      that error to the actor as a state-independent preference for some bins.
+    * ``"input"``: agent ``i``'s bin centre (``heading_bins(n_bins)``, the action the env flies)
+      is one more input of the action branch and the critic has one output, evaluated at every
+      bin. Every step then trains the values of all bins through the shared weights, and
+      neighbouring headings get neighbouring values, as in the critics of the continuous learners.
     """
 
     def __init__(self, n_agents: int, obs_dim: int, state_dim: int | None, n_bins: int, *,
-                 branch_size: int = 32, hidden_size: int = 256, features: nn.Module | None = None):
+                 branch_size: int = 32, hidden_size: int = 256, features: nn.Module | None = None,
+                 own_action: str = "heads"):
+        if own_action not in COMA_OWN_ACTIONS:
+            raise ValueError(f"own_action={own_action!r} is invalid; allowed: {' | '.join(COMA_OWN_ACTIONS)}")
         self.n_agents, self.obs_dim, self.n_bins = int(n_agents), int(obs_dim), int(n_bins)
         self.state_dim = int(state_dim) if state_dim else 0
+        self.own_action = own_action
+        own_input = own_action == "input"
         obs_in = self.n_agents * _agent_input_dim(features, obs_dim)
-        dims = ([self.state_dim] if self.state_dim else []) + [obs_in, self.n_agents * (self.n_bins + 1)]
-        super().__init__(dims, out_dim=self.n_bins, branch_size=branch_size, hidden_size=hidden_size)
+        dims = ([self.state_dim] if self.state_dim else []) + [obs_in, self.n_agents * (self.n_bins + 1) + own_input]
+        super().__init__(dims, out_dim=1 if own_input else self.n_bins, branch_size=branch_size,
+                         hidden_size=hidden_size)
         self.features = features
+        if own_input:
+            self.register_buffer("bins", heading_bins(self.n_bins), persistent=False)
 
     def action_inputs(self, index: torch.Tensor, dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
         """``index [*, n]`` chosen bins -> ``(others [*, n (agent i), n * U], agent [n, n])``."""
@@ -324,7 +350,15 @@ class ComaCritic(BranchCritic):
         lead = torch.broadcast_shapes(others.shape[:-1], agent.shape[:-1])
         a = torch.cat([others.expand(*lead, -1), agent.to(others.dtype).expand(*lead, -1)], -1)
         observation = per_agent_features(self.features, observation, self.n_agents)
-        return self.branches_forward(*self._with_state(state, bool(self.state_dim), [observation, a]))
+        if self.own_action == "heads":
+            return self.branches_forward(*self._with_state(state, bool(self.state_dim), [observation, a]))
+        # one row per bin: [*, U, F + 1]; the state and observation broadcast over the bins
+        U = self.n_bins
+        own = self.bins.to(a.dtype).unsqueeze(-1).expand(*lead, U, 1)
+        a = torch.cat([a.unsqueeze(-2).expand(*lead, U, a.shape[-1]), own], -1)
+        state = None if state is None else state.unsqueeze(-2)
+        inputs = self._with_state(state, bool(self.state_dim), [observation.unsqueeze(-2), a])
+        return self.branches_forward(*inputs).squeeze(-1)
 
 
 def _agent_rows(features: nn.Module | None, observation: torch.Tensor, obs_ndim: int) -> torch.Tensor:

@@ -15,6 +15,9 @@
 # one actor step per batch (algo.actor_updates); pymarl takes one critic step per time step
 # of the batch and one actor step. Learning rates and clip are the shared ones; pymarl's
 # (5e-4, one update per batch) are tuning=legacy's (conf/tuning_keys/legacy_coma.yaml).
+#
+# Critic: pymarl's, one output per bin of the agent's own heading (algo.critic_own_action=heads);
+# algo.critic_own_action=input takes that heading as an input instead (README, "COMA's critic").
 defaults:
   - coma_schema@algo  # code_torchrl/algorithms/coma.py
   - _self_
