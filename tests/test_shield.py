@@ -82,6 +82,24 @@ def test_other_turns_checks_the_worst_turn_of_each_sensed_uav():
     assert bool((margin <= straight + 1e-4).all()) and bool((margin < straight - 1e-2).any())
 
 
+def test_where_no_turn_is_safe_from_the_others_worst_turn_the_constant_velocity_check_decides():
+    env = SwarmAvoidanceEnv(n_uavs=3, n_obstacles=2, fov_deg=360.0, sensing_range=1000.0, batch_size=[1])
+    state = random_state(env.rules, 3, 2, 2, 1024, torch.Generator().manual_seed(4))
+    state.arrived[:] = False
+    observation = env.rules.observe(state).observation
+    action = (2 * torch.rand(1024, 3, 1, generator=torch.Generator().manual_seed(5)) - 1)
+    cautious = OneStepShield(env.rules, 3, 2, other_turns=5)
+    plain = OneStepShield(env.rules, 3, 2)
+    out, _ = cautious.correct(observation, action)
+    reference, _ = plain.correct(observation, action)
+    grid = torch.cat([action, cautious.turns.expand(1024, 3, -1)], -1)
+    worst_safe = (cautious.margins(observation, grid) >= cautious.buffer).any(-1)  # [B, n]
+    assert bool(worst_safe.any()) and bool((~worst_safe).any())
+    assert torch.equal(out[~worst_safe], reference[~worst_safe])
+    flown = torch.cat([out, cautious.turns.expand(1024, 3, -1)], -1)
+    assert bool((cautious.margins(observation, flown)[..., 0][worst_safe] >= cautious.buffer).all())
+
+
 def test_bad_shield_settings_are_one_line_errors(tmp_path):
     env = SwarmAvoidanceEnv(n_uavs=2, n_obstacles=1, batch_size=[1])
     with pytest.raises(ValueError, match="candidates=1 is invalid"):

@@ -10,9 +10,11 @@ unless that action's swept path of the coming step comes within the safety dista
 that keeps the distance (or, if none does, the one that keeps the most). It is decentralised
 like the actor: a UAV uses only its own observation and assumes that every sensed object
 keeps its observed velocity for the step (exact for the obstacles; the other UAVs may turn).
-With ``other_turns=k > 1`` each sensed UAV is instead assumed to make the worst of ``k``
-turns spread over its whole turning range: in a dense swarm two shielded UAVs can turn into
-each other in the same step, which the constant-velocity check cannot see.
+With ``other_turns=k > 1`` each sensed UAV is first assumed to make the worst of ``k``
+turns spread over its whole turning range (in a dense swarm two shielded UAVs can turn into
+each other in the same step, which the constant-velocity check cannot see); where no turn is
+safe under that assumption, the constant-velocity check decides as before, so the caution
+about the other UAVs never costs the exact check against the obstacles.
 Written by hand because it is the task's swept-distance rule (``TaskRules.swept``) applied
 to one UAV's observation; no library offers it. The rules come from the env, so the
 networks' layer imports nothing of the project.
@@ -74,27 +76,30 @@ class OneStepShield(TensorDictModuleBase):
 
     def margins(self, observation: torch.Tensor, turns: torch.Tensor) -> torch.Tensor:
         """[*, n, K]: for each UAV and candidate action ``turns`` [*, n, K], the smallest swept distance
-        of its coming step to a sensed object minus that object's safety distance (+inf: nothing sensed)."""
-        return self._margins(observation, *self.rules.heading_of(observation[..., 0, 1, :]), turns)
+        of its coming step to a sensed object minus that object's safety distance (+inf: nothing sensed);
+        each sensed UAV at the worst of its ``other_turns`` turns."""
+        return self._margins(observation, *self.rules.heading_of(observation[..., 0, 1, :]), turns)[0]
 
     def _margins(self, observation: torch.Tensor, heading: torch.Tensor, active: torch.Tensor,
-                 turns: torch.Tensor) -> torch.Tensor:
+                 turns: torch.Tensor) -> list[torch.Tensor]:
+        """The margins [*, n, K] of each check, strictest first: (worst turn of the other UAVs, constant
+        velocity) with ``other_turns > 1``, (constant velocity,) otherwise."""
         rules = self.rules
         _, _, velocity = rules._fly(heading.unsqueeze(-1), turns, active.unsqueeze(-1))  # [*, n, K, 2]
         rows = observation[..., 1:, :, :]  # [*, n, V - 1, 4, 2]; unsensed rows are zero
-        sensed = rows.flatten(-2).abs().sum(-1) > 0
+        sensed = rows.flatten(-2).abs().sum(-1).gt(0).unsqueeze(-2)
         relative = rows[..., 0, :] * rules.sensing_range
         object_velocity = rows[..., 1, :] * rules.uav_speed
         d = rules.swept(torch.zeros_like(relative[..., :1, None, :]), velocity.unsqueeze(-2),
                         relative.unsqueeze(-3), object_velocity.unsqueeze(-3))  # [*, n, K, V - 1]
+        checks = [d]
         if self.other_turns > 1 and self.n_others > 0:
             u = slice(0, self.n_others)  # the sensed UAVs' rows come first
             turned = (self.other_rotations @ object_velocity[..., u, None, :, None]).squeeze(-1)  # [*, n, n-1, k, 2]
             d_uu = rules.swept(torch.zeros_like(relative[..., :1, None, None, :]), velocity[..., None, None, :],
                                relative[..., u, None, :].unsqueeze(-4), turned.unsqueeze(-4))  # [*, n, K, n-1, k]
-            d = torch.cat([d_uu.amin(-1), d[..., self.n_others:]], -1)
-        d = torch.where(sensed.unsqueeze(-2), d - self.safe_distance, torch.inf)
-        return d.amin(-1)
+            checks.insert(0, torch.cat([d_uu.amin(-1), d[..., self.n_others:]], -1))
+        return [torch.where(sensed, c - self.safe_distance, torch.inf).amin(-1) for c in checks]
 
     def correct(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(the shielded action [*, n, 1], which UAV decisions it changed [*, n] bool) on plain tensors:
@@ -102,10 +107,12 @@ class OneStepShield(TensorDictModuleBase):
         actor = action[..., 0].clamp(-1.0, 1.0)
         turns = torch.cat([actor.unsqueeze(-1), self.turns.expand(*actor.shape, -1)], -1)  # [*, n, 1 + K]
         heading, active = self.rules.heading_of(observation[..., 0, 1, :])
-        margin = self._margins(observation, heading, active, turns)
-        safe = margin >= self.buffer
+        margins = self._margins(observation, heading, active, turns)
+        safe = margins[0] >= self.buffer
+        for margin in margins[1:]:  # a looser check only where the stricter one leaves no safe turn
+            safe = safe | (~safe.any(-1, keepdim=True) & (margin >= self.buffer))  # (ONNX has no bool Where)
         nearest = torch.where(safe, -(turns - actor.unsqueeze(-1)).abs(), -torch.inf).argmax(-1)
-        choice = torch.where(safe.any(-1), nearest, margin.argmax(-1))
+        choice = torch.where(safe.any(-1), nearest, margins[-1].argmax(-1))
         keep = safe[..., 0] | ~active  # an arrived UAV hovers; its action is ignored
         chosen = turns.gather(-1, choice.unsqueeze(-1))
         return torch.where(keep.unsqueeze(-1), action, chosen), ~keep
