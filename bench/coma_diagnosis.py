@@ -40,6 +40,7 @@ from pathlib import Path
 import torch
 
 from code_torchrl.environment import make_env
+from code_torchrl.models import COMA_OWN_ACTIONS
 from code_torchrl.train import make_collector, train
 from code_torchrl.trained_actor import load_learner
 
@@ -110,16 +111,13 @@ def diagnosis(checkpoint: str, episodes: int, seed: int, lookback: int) -> dict:
     }
 
 
-OWN_ACTIONS = ("heads", "input")  # models.COMA_OWN_ACTIONS, in the order reported
-
-
 def profile_drift(checkpoint: str, episodes: int, seed: int, train_episodes: int) -> dict[str, dict]:
     """Per ``critic_own_action``: the profile after half and after all ``train_episodes`` of a
     uniform-actor run from scratch, its drift between the two and its jaggedness at the end."""
     _, base, _ = load_learner(checkpoint)
     require_coma(base)
     out = {}
-    for own in OWN_ACTIONS:
+    for own in COMA_OWN_ACTIONS:
         with tempfile.TemporaryDirectory(prefix="coma_drift_") as folder:
             cfg = copy.deepcopy(base)
             cfg.run_dir = folder
