@@ -89,6 +89,9 @@ class TrainConfig:
     # extending a finished run needs it; the sweeps (conf/experiment) set False.
     keep_buffer: bool = True
     time_budget_s: float = 0.0
+    # end the run at the first validation whose success rate reaches this (0: never), so that
+    # sweeps measuring the wall time to a success level stop paying once it is reached
+    stop_at_success: float = 0.0
     # metres added to env.d_obs and env.d_v2v in the training episodes only: validation and
     # test keep the task's distances (docs/results.md, "A safety margin in training")
     safety_margin: float = 0.0
@@ -175,7 +178,7 @@ def saved_config(saved: dict[str, Any]) -> Any:
 # may be continued or skipped under another value of these, and they stay out of the
 # configuration hash that names multirun folders.
 BUDGET_KEYS = (
-    "train.episodes", "train.time_budget_s", "train.resume", "train.overwrite", "train.progress",
+    "train.episodes", "train.time_budget_s", "train.stop_at_success", "train.resume", "train.overwrite", "train.progress",
     "train.keep_buffer", "train.checkpoint_every", "run_dir",
 )
 
@@ -339,4 +342,6 @@ def validate(cfg: Any) -> None:
     _check(cfg.train.safety_margin >= 0.0, "train.safety_margin", cfg.train.safety_margin, "a float >= 0 (metres)")
     _check(cfg.train.warmup_episodes >= 0, "train.warmup_episodes", cfg.train.warmup_episodes, ">= 0")
     _check(cfg.train.time_budget_s >= 0, "train.time_budget_s", cfg.train.time_budget_s, ">= 0 (0 = no limit)")
+    _check(0.0 <= cfg.train.stop_at_success <= 1.0, "train.stop_at_success", cfg.train.stop_at_success,
+           "a success rate in [0, 1] (0 = never stop early)")
     _check(not (cfg.train.resume and cfg.train.overwrite), "train.resume/overwrite", (True, True), "at most one of them true")

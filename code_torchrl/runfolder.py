@@ -102,7 +102,8 @@ class RunFolder:
         return None
 
     def finished(self, cfg: DictConfig) -> dict[str, Any] | None:
-        """The summary if the folder's run finished at least ``train.episodes`` with this config.
+        """The summary if the folder's run finished at least ``train.episodes`` with this config, or
+        stopped at a success rate at least ``train.stop_at_success``.
 
         Raises :class:`ConfigError` naming the keys that differ when the folder holds another config.
         """
@@ -115,8 +116,11 @@ class RunFolder:
                     f"run folder {str(self.path)!r} holds a run with another config ({'; '.join(diff)}); "
                     "pick another run_dir / hydra.run.dir, or pass train.overwrite=true to move that run aside"
                 )
-        if self.summary is not None and int(self.summary.get("episodes", 0)) >= cfg.train.episodes:
-            return self.summary
+        if self.summary is not None:
+            stopped = self.summary.get("stopped_at_success")  # the run ended at train.stop_at_success
+            if int(self.summary.get("episodes", 0)) >= cfg.train.episodes or (
+                    stopped is not None and 0 < cfg.train.stop_at_success <= stopped):
+                return self.summary
         return None
 
     # ------------------------------------------------------------------ writes

@@ -167,6 +167,7 @@ class Trainer:
         self.recent = {key: deque(maxlen=100) for key in EPISODE_SCALARS}
         self.last_eval: dict[str, float] = {}
         self.first_success: dict[str, float] = {}
+        self.stopped_at_success: float | None = None  # train.stop_at_success, once a validation reached it
         self.best: dict[str, Any] = {"score": None, "episode": -1, "actor": None}
         if cfg.train.resume and folder.checkpoint is not None:
             self._load(folder.checkpoint)
@@ -278,9 +279,8 @@ class Trainer:
         for key, value in result.items():
             self.logger.log_scalar(f"eval/{key}", value, step=self.episodes)
         self.logger.log_scalar("eval/wall_time_s", self.elapsed(), step=self.episodes)
-        for level in ("0.90", "0.95"):
-            # rates are float32 means: 95/100 reads 0.9499999..., so compare with a tolerance
-            if level not in self.first_success and result["success_rate"] >= float(level) - 1e-6:
+        for level in self._success_levels():
+            if level not in self.first_success and _reaches(result["success_rate"], float(level)):
                 self.first_success[level] = self.elapsed()
         score = [result["success_rate"], result["episode_reward"]]
         if self.best["score"] is None or score > self.best["score"]:
@@ -288,6 +288,14 @@ class Trainer:
             self.best = {"score": score, "episode": self.episodes, "actor": actor_state}
         self.last_eval = result
         return result
+
+    def _success_levels(self) -> list[str]:
+        """The success rates whose first wall time the summary reports (``time_to_success_s``)."""
+        levels = ["0.90", "0.95"]
+        stop = self.cfg.train.stop_at_success
+        if stop > 0 and f"{stop:.2f}" not in levels:
+            levels.append(f"{stop:.2f}")
+        return levels
 
     def _test(self) -> dict[str, Any]:
         """Held-back test episodes for the last actor and for the best validated one."""
@@ -363,8 +371,11 @@ class Trainer:
                     cfg.train.time_budget_s > 0 and self.elapsed() >= cfg.train.time_budget_s)
                 if self.episodes >= next_eval or finished:
                     with self._timed("evaluation_s"):
-                        self._evaluate()
+                        result = self._evaluate()
                     next_eval += cfg.train.eval_every
+                    if cfg.train.stop_at_success > 0 and _reaches(result["success_rate"], cfg.train.stop_at_success):
+                        self.stopped_at_success = float(cfg.train.stop_at_success)
+                        finished = True
                 if self.episodes >= next_ckpt or finished:
                     self._save()
                     next_ckpt += cfg.train.checkpoint_every
@@ -392,6 +403,7 @@ class Trainer:
             "eval": test["best"], "eval_last": test["last"], "eval_best_episode": test["best_episode"],
             "validation_last": self.last_eval, "time_to_success_s": self.first_success,
             "total_frames": self.frames, "time_s": dict(self.timers),
+            **({} if self.stopped_at_success is None else {"stopped_at_success": self.stopped_at_success}),
             "checkpoint": str(self.checkpoint_path),
             "logs": str(self.run_dir / self.cfg.logger), "tensorboard": str(self.run_dir / "tensorboard"),
         }
@@ -410,6 +422,11 @@ class Trainer:
             if isinstance(value, (int, float)) and math.isfinite(value):
                 metrics[tag] = float(value)
         self.logger.experiment.add_hparams(flat_hparams(self.cfg), metrics, run_name=f"hparams-{self.episodes}")
+
+
+def _reaches(rate: float, level: float) -> bool:
+    """Rates are float32 means (95/100 reads 0.9499999...): compare with a tolerance."""
+    return rate >= level - 1e-6
 
 
 def _mean(values) -> float:

@@ -106,6 +106,32 @@ def test_frames_timers_and_final_test_metrics_in_the_hparams(tmp_path):
     assert "_hparams_/session_start_info" in session.PluginTagToContent("hparams")  # the HParams view's session
 
 
+def test_stop_at_success_ends_the_run_at_the_first_validation_that_reaches_it(tmp_path, monkeypatch):
+    import code_torchrl.train as train_module
+
+    real = train_module.summarise
+    validations = []
+
+    def rising(metrics):  # the first two validations succeed at 0.5, then 0.75; everything after as it is
+        result = real(metrics)
+        if len(validations) < 2:
+            validations.append(result)
+            result = {**result, "success_rate": 0.25 * (len(validations) + 1)}
+        return result
+
+    monkeypatch.setattr(train_module, "summarise", rising)
+    args = ("train.eval_every=8", "train.checkpoint_every=8", "train.stop_at_success=0.75")
+    summary = train(make_cfg(tmp_path, *args))
+    assert summary["episodes"] == 16 and summary["stopped_at_success"] == 0.75  # not the 48 asked for
+    assert set(summary["time_to_success_s"]) == {"0.75"}
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["counters"]["episodes"] == 16
+    assert [step for step, _ in tb_scalars(tmp_path, "eval/success_rate")] == [8, 16]
+    assert train(make_cfg(tmp_path, *args)) == summary  # a rerun finds it finished (also at a lower level)
+    assert train(make_cfg(tmp_path, "train.eval_every=8", "train.checkpoint_every=8", "train.stop_at_success=0.5")) == summary
+    longer = train(make_cfg(tmp_path, "train.eval_every=8", "train.checkpoint_every=8", "train.resume=true"))
+    assert longer["episodes"] == 48 and "stopped_at_success" not in longer  # without the stop it goes on
+
+
 def test_csv_logger_writes_the_same_scalars(tmp_path):
     summary = train(make_cfg(tmp_path, "logger=csv", "train.episodes=16", "train.eval_every=16"))
     scalars = tmp_path / "csv" / "scalars"
@@ -148,6 +174,7 @@ def test_same_seed_same_learning_curve(tmp_path):
         ("algo=vdn algo.n_bins=5", "algo.n_bins is not an option of algo=vdn; its options: action_penalty, actor_features"),
         ("train.foo=1", "Could not override 'train.foo'. Key 'foo' not in 'TrainConfig'"),
         ("logger=wandb", "logger='wandb' is invalid; allowed: tensorboard | csv"),
+        ("train.stop_at_success=1.5", "train.stop_at_success=1.5 is invalid; allowed: a success rate in [0, 1]"),
         pytest.param("device=cuda", "device='cuda' is invalid; allowed: cpu (torch.cuda.is_available() is False",
                      marks=pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is there")),
     ],
