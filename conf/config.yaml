@@ -42,6 +42,7 @@ hydra:
       tuning: ${code_group_options:tuning}
       +preset: ${code_group_options:preset}
       +experiment: ${code_group_options:experiment}
+      +lr: ${code_group_options:lr}
 
       == Config ==
       Override anything in the config (foo.bar=value); algo.* has the chosen algorithm's keys only

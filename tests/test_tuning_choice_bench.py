@@ -1,0 +1,49 @@
+"""bench/tuning_choice.py: the tuning search's rule (the shared point unless another beats it by the margin)."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import yaml
+from _bench import load_bench
+
+bench = load_bench("tuning_choice")
+
+
+def fake_run(root, algo, actor_lr, critic_lr, rates):
+    """A finished run logged with logger=csv: its validations' success rates."""
+    run = root / algo / f"lr{actor_lr}-{critic_lr}" / "seed0"
+    (run / "csv" / "scalars" / "eval").mkdir(parents=True)
+    cfg = {"env": {"name": "2u1o"}, "reward": "ave", "seed": 0,
+           "algo": {"name": algo, "actor_update": "dpg", "actor_lr": actor_lr, "critic_lr": critic_lr}}
+    (run / "config.yaml").write_text(yaml.safe_dump(cfg))
+    (run / "summary.json").write_text(json.dumps({"episodes": 1500}))
+    lines = [f"{250 * (i + 1)},{rate}" for i, rate in enumerate(rates)]
+    (run / "csv" / "scalars" / "eval" / "success_rate.csv").write_text("\n".join(lines) + "\n")
+
+
+def test_the_rule_keeps_the_shared_point_within_the_margin():
+    shared = bench.SHARED
+    assert bench.choose({shared: 0.90, (1e-3, 2e-3): 0.94}, 0.05) == shared
+    assert bench.choose({shared: 0.90, (1e-3, 2e-3): 0.96, (2.5e-4, 5e-4): 0.99}, 0.05) == (2.5e-4, 5e-4)
+    with pytest.raises(ValueError, match="shared learning rates"):
+        bench.choose({(1e-3, 2e-3): 0.5}, 0.05)
+
+
+def test_the_table_scores_the_last_validations(tmp_path, capsys):
+    fake_run(tmp_path, "vdn", 5e-4, 1e-3, [0.0, 0.2, 0.5, 0.5, 0.5, 0.5])
+    fake_run(tmp_path, "vdn", 1e-3, 2e-3, [0.0, 0.5, 0.9, 0.8, 0.7, 0.9])  # last three: 0.80
+    fake_run(tmp_path, "coma", 5e-4, 1e-3, [0.0, 0.0, 0.0, 0.02, 0.0, 0.01])
+    bench.main([str(tmp_path), "--json", str(tmp_path / "out.json")])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "| algorithm | 0.0005 / 0.001 | 0.001 / 0.002 | chosen (actor / critic lr) |"
+    assert lines[2] == "| coma | 0.01 | — | 0.0005 / 0.001 (shared) |"
+    assert lines[3] == "| vdn | 0.50 | 0.80 | 0.001 / 0.002 |"
+    saved = json.loads((tmp_path / "out.json").read_text())
+    assert saved["chosen"]["vdn"] == {"actor_lr": 1e-3, "critic_lr": 2e-3}
+
+
+def test_an_empty_folder_is_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        bench.main([str(tmp_path)])
+    assert "holds no finished run" in capsys.readouterr().err.splitlines()[-1]
