@@ -29,6 +29,13 @@ def test_mission_objective_is_the_default_and_the_paper_is_one_override():
     assert (cls.timeout, cls.absorbing_success, cls.observe_time, cls.r_energy) == ("truncate", False, False, 0.0)
 
 
+def test_mission_exit_is_the_mission_with_exits_as_costly_as_collisions():
+    mission, exit_ = _compose().env, _compose("objective=mission_exit").env
+    assert mission.r_exit == 0.0 and exit_.r_exit == exit_.r_collide == -10.0
+    assert {k: v for k, v in exit_.items() if k != "r_exit"} == {k: v for k, v in mission.items() if k != "r_exit"}
+    assert _compose("objective=mission_exit", "env.r_collide=-5").env.r_exit == -5.0  # tied to the collision
+
+
 def test_presets_set_scenario_and_budget():
     cfg = _compose("+preset=3u2o")
     assert (cfg.env.name, cfg.env.n_uavs, cfg.env.n_obstacles, cfg.train.episodes) == ("3u2o", 3, 2, 6000)

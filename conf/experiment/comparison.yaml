@@ -5,6 +5,9 @@
 #   code-train -m +experiment=comparison env=2u1o hydra/launcher=local_parallel
 #   code-train -m +experiment=comparison env=3u2o reward=ave hydra/launcher=local_parallel
 #   code-report runs/comparison/2u1o-ave runs/comparison/2u1o-min
+# The labelled protocol with exits as costly as collisions (conf/objective/mission_exit.yaml):
+#   code-train -m +experiment=comparison objective=mission_exit env=3u2o reward=ave hydra/launcher=local_parallel \
+#       'hydra.sweep.dir=runs/comparison_exit/${env.name}-${reward}'
 # The learners fly without the one-step shield (train.shield=false): the shield rewrites
 # unsafe actions whatever the policy, so it would hide the differences being measured.
 # Budget: 3000 episodes, exploration annealed over the first 2000, one gradient step per
