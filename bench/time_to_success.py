@@ -39,6 +39,7 @@ def run_row(run: Run, level: str) -> dict:
         "episodes": s["episodes"] if reached and s.get("stopped_at_success") is not None else None,
         "gradient_steps": s["gradient_steps"]["critic"] if reached and s.get("stopped_at_success") is not None else None,
         "wall_time_s": s["wall_time_s"],
+        "collection_s": s.get("time_s", {}).get("collection_s"), "update_s": s.get("time_s", {}).get("update_s"),
         "test_success_chosen": s["eval"]["success_rate"], "test_success_last": s["eval_last"]["success_rate"],
     }
 
@@ -51,11 +52,21 @@ def _mean_std(values: list[float], digits: int = 0) -> str:
     return f"{mean:,.{digits}f} ± {std:,.{digits}f}"
 
 
+def _shares(cell: list[dict]) -> str:
+    """Mean share of the runs' wall time spent collecting and updating (where the time goes)."""
+    timed = [r for r in cell if r["collection_s"] is not None and r["update_s"] is not None]
+    if not timed:
+        return "—"
+    total = sum(r["wall_time_s"] for r in timed)
+    return (f"{sum(r['collection_s'] for r in timed) / total:.0%} / "
+            f"{sum(r['update_s'] for r in timed) / total:.0%}")
+
+
 def table(rows: list[dict]) -> str:
     """The markdown table, one line per cell, ordered by updates per episode, then num_envs."""
     lines = ["| updates / episode | `num_envs` | reached | wall time to the level (s) | IQM [95 % CI] (s) "
-             "| episodes | gradient steps | test success, chosen / last |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| episodes | gradient steps | collection / updates, share of the run | test success, chosen / last |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for upe, envs in sorted({(r["updates_per_episode"], r["num_envs"]) for r in rows}):
         cell = [r for r in rows if r["num_envs"] == envs and r["updates_per_episode"] == upe]
         done = [r for r in cell if r["reached"]]
@@ -68,7 +79,7 @@ def table(rows: list[dict]) -> str:
             + ("—" if ci is None else f"{ci[0]:,.0f} [{ci[1]:,.0f}, {ci[2]:,.0f}]")
             + f" | {_mean_std([r['episodes'] for r in done if r['episodes'] is not None])}"
             f" | {_mean_std([r['gradient_steps'] for r in done if r['gradient_steps'] is not None])}"
-            f" | {chosen:.2f} / {last:.2f} |")
+            f" | {_shares(cell)} | {chosen:.2f} / {last:.2f} |")
     return "\n".join(lines)
 
 
