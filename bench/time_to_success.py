@@ -92,12 +92,12 @@ def figure(rows: list[dict], level: str, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for upe in sorted({r["updates_per_episode"] for r in rows}):
         envs = sorted({r["num_envs"] for r in rows if r["updates_per_episode"] == upe})
-        means = []
-        for e in envs:
-            times = [r["time_s"] for r in rows if r["updates_per_episode"] == upe and r["num_envs"] == e and r["reached"]]
-            means.append(statistics.fmean(times) if times else float("nan"))
-            ax.scatter([e] * len(times), times, s=12, alpha=0.5)
-        ax.plot(envs, means, marker="o", label=f"{upe:g} updates / episode")
+        seeds = {e: [r["time_s"] for r in rows if r["updates_per_episode"] == upe and r["num_envs"] == e and r["reached"]]
+                 for e in envs}
+        means = [statistics.fmean(seeds[e]) if seeds[e] else float("nan") for e in envs]
+        (line,) = ax.plot(envs, means, marker="o", label=f"{upe:g} updates / episode")
+        for e in envs:  # each seed's run, in its line's colour
+            ax.scatter([e] * len(seeds[e]), seeds[e], s=12, alpha=0.5, color=line.get_color())
     ax.set_xscale("log", base=2)
     ax.set_xlabel("train.num_envs (environments collected side by side)")
     ax.set_ylabel(f"wall time to {float(level):.0%} validation success (s)")
