@@ -6,7 +6,11 @@ replaces the shared tuning's only when its score is higher by more than ``--marg
 the best such point wins (the rule written in ``conf/experiment/tuning_search.yaml`` before the
 runs). Prints one row per algorithm: every point's score and the chosen point.
 
-    python bench/tuning_choice.py runs/tuning_search [--json docs/figures/tuning_search.json]
+    python bench/tuning_choice.py runs/tuning_search [--json docs/figures/tuning_search.json] [--write-tuning conf]
+
+``--write-tuning CONF`` writes the choice as a tuning: ``CONF/tuning/searched.yaml`` and, for each
+algorithm whose choice is not the shared point, ``CONF/tuning_keys/searched_<algo>.yaml`` with its
+two learning rates (``code-train tuning=searched`` then trains every algorithm at its chosen point).
 """
 from __future__ import annotations
 
@@ -39,12 +43,33 @@ def choose(scores: dict[tuple[float, float], float], margin: float) -> tuple[flo
     return best if scores[best] > scores[SHARED] + margin else SHARED
 
 
+def write_tuning(conf: Path, choices: dict[str, tuple[float, float]], sweep: Path) -> list[Path]:
+    """``tuning=searched``: the group file, and the keys of every algorithm the search moved off the shared point."""
+    written = [conf / "tuning" / "searched.yaml"]
+    written[0].parent.mkdir(parents=True, exist_ok=True)
+    written[0].write_text(
+        "# @package _global_\n"
+        "# The learning rates chosen by the tuning search (conf/experiment/tuning_search.yaml, the rule there),\n"
+        f"# written by bench/tuning_choice.py from {sweep.as_posix()}: conf/tuning_keys/searched_<algo>.yaml for the\n"
+        "# algorithms it moved off the shared point; every other algorithm keeps the shared tuning.\n")
+    (conf / "tuning_keys").mkdir(parents=True, exist_ok=True)
+    for name, (actor_lr, critic_lr) in sorted(choices.items()):
+        if (actor_lr, critic_lr) == SHARED:
+            continue
+        path = conf / "tuning_keys" / f"searched_{name}.yaml"
+        path.write_text(f"# tuning=searched for algo={name} (bench/tuning_choice.py)\n"
+                        f"actor_lr: {actor_lr:g}\ncritic_lr: {critic_lr:g}\n")
+        written.append(path)
+    return written
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("sweep", type=Path, help="the search's sweep folder")
     parser.add_argument("--last", type=int, default=3, help="validations averaged per run (default 3)")
     parser.add_argument("--margin", type=float, default=0.05, help="how much a point must beat the shared one by")
     parser.add_argument("--json", type=Path, help="every score and the choices")
+    parser.add_argument("--write-tuning", type=Path, metavar="CONF", help="write the choice as tuning=searched under CONF")
     args = parser.parse_args(argv)
     if not args.sweep.is_dir():
         parser.error(f"sweep={str(args.sweep)!r} is not a folder; allowed: the tuning search's sweep folder")
@@ -60,6 +85,7 @@ def main(argv: list[str] | None = None) -> None:
     print("| algorithm | " + " | ".join(f"{a:g} / {c:g}" for a, c in points) + " | chosen (actor / critic lr) |")
     print("|---|" + "---:|" * len(points) + "---|")
     choices = {}
+    names = {run.algo: run.config["algo"]["name"] for run in runs}  # "code[dpg]" -> "code"
     for algo in sorted(table):
         scores = table[algo]
         try:
@@ -78,6 +104,12 @@ def main(argv: list[str] | None = None) -> None:
             "scores": {a: {f"{p[0]:g}/{p[1]:g}": s for p, s in table[a].items()} for a in table},
             "chosen": {a: None if c is None else {"actor_lr": c[0], "critic_lr": c[1]} for a, c in choices.items()},
         }, indent=1) + "\n")
+    if args.write_tuning:
+        missing = sorted(a for a, c in choices.items() if c is None)
+        if missing:
+            parser.error(f"--write-tuning needs a choice for every algorithm; {', '.join(missing)} has no run at the shared point")
+        for path in write_tuning(args.write_tuning, {names[a]: c for a, c in choices.items()}, args.sweep):
+            print(f"wrote {path}")
 
 
 if __name__ == "__main__":

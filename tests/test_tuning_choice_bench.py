@@ -2,10 +2,16 @@
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
 
 import pytest
 import yaml
 from _bench import load_bench
+from hydra import compose, initialize_config_dir
+
+import code_torchrl.conf as shipped
+from code_torchrl.config import register_configs
 
 bench = load_bench("tuning_choice")
 
@@ -41,6 +47,25 @@ def test_the_table_scores_the_last_validations(tmp_path, capsys):
     assert lines[3] == "| vdn | 0.50 | 0.80 | 0.001 / 0.002 |"
     saved = json.loads((tmp_path / "out.json").read_text())
     assert saved["chosen"]["vdn"] == {"actor_lr": 1e-3, "critic_lr": 2e-3}
+
+
+def test_the_choice_is_written_as_a_tuning_hydra_composes(tmp_path, capsys):
+    fake_run(tmp_path, "vdn", 5e-4, 1e-3, [0.5, 0.5, 0.5])
+    fake_run(tmp_path, "vdn", 1e-3, 2e-3, [0.9, 0.9, 0.9])
+    fake_run(tmp_path, "code", 5e-4, 1e-3, [1.0, 1.0, 1.0])
+    conf = tmp_path / "conf"
+    bench.main([str(tmp_path), "--write-tuning", str(conf)])
+    assert sorted(p.name for p in conf.rglob("*.yaml")) == ["searched.yaml", "searched_vdn.yaml"]  # code stays shared
+    assert yaml.safe_load((conf / "tuning_keys" / "searched_vdn.yaml").read_text()) == {"actor_lr": 1e-3, "critic_lr": 2e-3}
+    tree = tmp_path / "tree"
+    shutil.copytree(Path(shipped.__file__).parent, tree)
+    for path in conf.rglob("*.yaml"):
+        shutil.copy(path, tree / path.relative_to(conf))
+    register_configs()
+    with initialize_config_dir(config_dir=str(tree), version_base="1.3"):
+        vdn = compose("config", overrides=["algo=vdn", "tuning=searched"])
+        code = compose("config", overrides=["algo=code", "tuning=searched"])
+    assert (vdn.algo.actor_lr, vdn.algo.critic_lr) == (1e-3, 2e-3) and (code.algo.actor_lr, code.algo.critic_lr) == (5e-4, 1e-3)
 
 
 def test_an_empty_folder_is_one_line(tmp_path, capsys):
