@@ -1,7 +1,8 @@
 """The choice of the tuning search (``code-train -m +experiment=tuning_search``), by its fixed rule.
 
 Each algorithm ran once at each point of the learning-rate grid (``conf/lr/``). A run's score is
-its mean validation success over its last ``--last`` validations (``eval/success_rate``); a point
+its mean validation success over its last ``--last`` validations (``eval/success_rate``), a point's
+the mean over its seeds; a point
 replaces the shared tuning's only when its score is higher by more than ``--margin``, and then
 the best such point wins (the rule written in ``conf/experiment/tuning_search.yaml`` before the
 runs). Prints one row per algorithm: every point's score and the chosen point.
@@ -74,11 +75,13 @@ def main(argv: list[str] | None = None) -> None:
     if not args.sweep.is_dir():
         parser.error(f"sweep={str(args.sweep)!r} is not a folder; allowed: the tuning search's sweep folder")
     runs = [run for run in find_runs(args.sweep) if run.summary is not None]
-    table: dict[str, dict[tuple[float, float], float]] = {}
+    per_seed: dict[str, dict[tuple[float, float], list[float]]] = {}
     for run in runs:
         value = score(run, args.last)
         if value is not None:
-            table.setdefault(run.algo, {})[point_of(run)] = value
+            per_seed.setdefault(run.algo, {}).setdefault(point_of(run), []).append(value)
+    # a point run with several seeds scores their mean
+    table = {algo: {p: statistics.fmean(v) for p, v in scores.items()} for algo, scores in per_seed.items()}
     if not table:
         parser.error(f"sweep={str(args.sweep)!r} holds no finished run with {args.last} validations")
     points = sorted({p for scores in table.values() for p in scores})

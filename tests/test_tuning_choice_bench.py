@@ -16,11 +16,11 @@ from code_torchrl.config import register_configs
 bench = load_bench("tuning_choice")
 
 
-def fake_run(root, algo, actor_lr, critic_lr, rates):
+def fake_run(root, algo, actor_lr, critic_lr, rates, seed=0):
     """A finished run logged with logger=csv: its validations' success rates."""
-    run = root / algo / f"lr{actor_lr}-{critic_lr}" / "seed0"
+    run = root / algo / f"lr{actor_lr}-{critic_lr}" / f"seed{seed}"
     (run / "csv" / "scalars" / "eval").mkdir(parents=True)
-    cfg = {"env": {"name": "2u1o"}, "reward": "ave", "seed": 0,
+    cfg = {"env": {"name": "2u1o"}, "reward": "ave", "seed": seed,
            "algo": {"name": algo, "actor_update": "dpg", "actor_lr": actor_lr, "critic_lr": critic_lr}}
     (run / "config.yaml").write_text(yaml.safe_dump(cfg))
     (run / "summary.json").write_text(json.dumps({"episodes": 1500}))
@@ -40,10 +40,12 @@ def test_the_table_scores_the_last_validations(tmp_path, capsys):
     fake_run(tmp_path, "vdn", 5e-4, 1e-3, [0.0, 0.2, 0.5, 0.5, 0.5, 0.5])
     fake_run(tmp_path, "vdn", 1e-3, 2e-3, [0.0, 0.5, 0.9, 0.8, 0.7, 0.9])  # last three: 0.80
     fake_run(tmp_path, "coma", 5e-4, 1e-3, [0.0, 0.0, 0.0, 0.02, 0.0, 0.01])
+    fake_run(tmp_path, "coma", 5e-4, 1e-3, [0.0, 0.0, 0.0, 0.0, 0.0, 0.03], seed=1)  # the two seeds average: 0.01
     bench.main([str(tmp_path), "--json", str(tmp_path / "out.json")])
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "| algorithm | 0.0005 / 0.001 | 0.001 / 0.002 | chosen (actor / critic lr) |"
     assert lines[2] == "| coma | 0.01 | — | 0.0005 / 0.001 (shared) |"
+    assert json.loads((tmp_path / "out.json").read_text())["scores"]["coma"]["0.0005/0.001"] == pytest.approx(0.01)
     assert lines[3] == "| vdn | 0.50 | 0.80 | 0.001 / 0.002 |"
     saved = json.loads((tmp_path / "out.json").read_text())
     assert saved["chosen"]["vdn"] == {"actor_lr": 1e-3, "critic_lr": 2e-3}
