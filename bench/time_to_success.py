@@ -30,26 +30,29 @@ def cell_of(run: Run) -> tuple[int, float]:
 def run_row(run: Run, level: str) -> dict:
     """What one finished run says about reaching ``level`` (times are None where it never did)."""
     s = run.summary
+    envs, upe = cell_of(run)
     reached = level in s.get("time_to_success_s", {})
+    # a run stopped at the level ended at the validation that reached it: its counts are the level's
+    stopped = reached and s.get("stopped_at_success") is not None
+    timers = s.get("time_s", {})
     return {
-        "num_envs": cell_of(run)[0], "updates_per_episode": cell_of(run)[1], "seed": run.seed,
+        "num_envs": envs, "updates_per_episode": upe, "seed": run.seed,
         "path": str(run.path), "reached": reached,
         "time_s": s["time_to_success_s"][level] if reached else None,
-        # a run stopped at the level ended at the validation that reached it
-        "episodes": s["episodes"] if reached and s.get("stopped_at_success") is not None else None,
-        "gradient_steps": s["gradient_steps"]["critic"] if reached and s.get("stopped_at_success") is not None else None,
+        "episodes": s["episodes"] if stopped else None,
+        "gradient_steps": s["gradient_steps"]["critic"] if stopped else None,
         "wall_time_s": s["wall_time_s"],
-        "collection_s": s.get("time_s", {}).get("collection_s"), "update_s": s.get("time_s", {}).get("update_s"),
+        "collection_s": timers.get("collection_s"), "update_s": timers.get("update_s"),
         "test_success_chosen": s["eval"]["success_rate"], "test_success_last": s["eval_last"]["success_rate"],
     }
 
 
-def _mean_std(values: list[float], digits: int = 0) -> str:
+def _mean_std(values: list[float]) -> str:
+    """``mean ± std`` in whole units (seconds, episodes, steps); code_torchrl.report's keeps two decimals."""
     if not values:
         return "—"
-    mean = statistics.fmean(values)
     std = statistics.stdev(values) if len(values) > 1 else 0.0
-    return f"{mean:,.{digits}f} ± {std:,.{digits}f}"
+    return f"{statistics.fmean(values):,.0f} ± {std:,.0f}"
 
 
 def _shares(cell: list[dict]) -> str:
