@@ -1,6 +1,7 @@
 """Environment throughput: SwarmAvoidanceEnv (3U2O) against VMAS ``navigation`` (3 agents).
 
-Measures, for each batch size B, single-threaded by default:
+Measures, for each backend (``torch``: the tensor kernel, ``native``: the compiled one) and
+each batch size B, single-threaded by default:
 
 - ``env.step``: a loop of ``env.step`` + ``env.step_mdp`` with zero actions, timing only
   ``env.step`` (TorchRL's ``EnvBase.step`` around our ``_step``: what a collector pays).
@@ -19,8 +20,8 @@ Measures, for each batch size B, single-threaded by default:
 Prints a markdown table and writes it to ``docs/performance.md`` under
 ``## Environment throughput`` (other sections of that file are kept).
 
-    python bench/env_throughput.py                       # B = 1 64 1024 16384
-    python bench/env_throughput.py --batch-sizes 1 1024 --steps 100 --skip-vmas --no-write
+    python bench/env_throughput.py                       # B = 1 64 1024 16384, both backends
+    python bench/env_throughput.py --batch-sizes 1 1024 --steps 100 --skip-vmas --no-write --backends native
 """
 from __future__ import annotations
 
@@ -55,9 +56,9 @@ def steps_for(B: int, steps: int) -> int:
     return max(10, steps // 10) if B >= 4096 else steps
 
 
-def time_env_step(B: int, steps: int, repeats: int) -> tuple[float, float]:
+def time_env_step(B: int, steps: int, repeats: int, backend: str = "torch") -> tuple[float, float]:
     """Best (wall, cpu) seconds per env.step over ``repeats`` runs of ``steps`` steps."""
-    env = SwarmAvoidanceEnv(3, 2, batch_size=B, seed=0)
+    env = SwarmAvoidanceEnv(3, 2, batch_size=B, seed=0, backend=backend)
     zero = torch.zeros(B, 3, 1)
     td = env.reset()
     td["agents", "action"] = zero
@@ -78,9 +79,9 @@ def time_env_step(B: int, steps: int, repeats: int) -> tuple[float, float]:
     return best_w, best_c
 
 
-def time_rollout(B: int, steps: int, repeats: int) -> tuple[float, float]:
+def time_rollout(B: int, steps: int, repeats: int, backend: str = "torch") -> tuple[float, float]:
     """Best (wall, cpu) seconds per env-step batch of ``env.rollout`` with auto-reset on."""
-    env = SwarmAvoidanceEnv(3, 2, batch_size=B, seed=0)
+    env = SwarmAvoidanceEnv(3, 2, batch_size=B, seed=0, backend=backend)
     zero = torch.zeros(B, 3, 1)
 
     def policy(td):
@@ -164,6 +165,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200, help="timed steps per run (batches >= 4096: steps/10)")
     parser.add_argument("--repeats", type=int, default=3, help="runs per measurement; the best is reported")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--backends", nargs="+", choices=["torch", "native"], default=["torch", "native"])
     parser.add_argument("--skip-vmas", action="store_true")
     parser.add_argument("--no-write", action="store_true", help=f"print only, do not update {DOC.relative_to(REPO)}")
     args = parser.parse_args()
@@ -171,27 +173,31 @@ def main() -> None:
 
     load_before = loadavg()
     rows = []
+    if "native" in args.backends:
+        SwarmAvoidanceEnv(3, 2, backend="native")  # build the compiled kernel (once per machine) before timing
     for B in args.batch_sizes:
         n = steps_for(B, args.steps)
-        wall, cpu = time_env_step(B, n * (5 if B == 1 else 1), args.repeats)
-        roll, roll_cpu = time_rollout(B, min(n, 60), args.repeats)
         vm = None if args.skip_vmas else time_vmas(B, max(5, n // 4), args.repeats)
-        rows.append((B, wall, cpu, roll, roll_cpu, vm))
-        print(f"B={B}: env.step {wall * 1e6:.0f} us (cpu {cpu * 1e6:.0f} us), rollout {roll * 1e6:.0f} us/step "
-              f"(cpu {roll_cpu * 1e6:.0f} us)"
-              + ("" if vm is None else f", vmas {vm * 1e6:.0f} us/step"), flush=True)
+        for backend in args.backends:
+            wall, cpu = time_env_step(B, n * (5 if B == 1 else 1), args.repeats, backend)
+            roll, roll_cpu = time_rollout(B, min(n, 60), args.repeats, backend)
+            rows.append((backend, B, wall, cpu, roll, roll_cpu, vm))
+            print(f"{backend} B={B}: env.step {wall * 1e6:.0f} us (cpu {cpu * 1e6:.0f} us), rollout "
+                  f"{roll * 1e6:.0f} us/step (cpu {roll_cpu * 1e6:.0f} us)"
+                  + ("" if vm is None else f", vmas {vm * 1e6:.0f} us/step"), flush=True)
     floor = torchrl_floor(2000, args.repeats)
     load_after = loadavg()
 
     lines = [
-        "| B | `env.step` (µs) | env-steps/s, `env.step` | same, CPU time | env-steps/s, `rollout` (auto-reset) "
-        "| same, CPU time | VMAS `navigation` env-steps/s | ratio to VMAS |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| backend | B | `env.step` (µs) | env-steps/s, `env.step` | same, CPU time | env-steps/s, `rollout` "
+        "(auto-reset) | same, CPU time | VMAS `navigation` env-steps/s | ratio to VMAS |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for B, wall, cpu, roll, roll_cpu, vm in rows:
+    for backend, B, wall, cpu, roll, roll_cpu, vm in rows:
         ratio = "–" if vm is None else f"{vm / wall:.0f}×"
-        lines.append(f"| {B} | {wall * 1e6:,.0f} | {fmt_rate(B / wall)} | {fmt_rate(B / cpu)} | {fmt_rate(B / roll)} "
-                     f"| {fmt_rate(B / roll_cpu)} | {fmt_rate(None if vm is None else B / vm)} | {ratio} |")
+        lines.append(f"| {backend} | {B} | {wall * 1e6:,.0f} | {fmt_rate(B / wall)} | {fmt_rate(B / cpu)} "
+                     f"| {fmt_rate(B / roll)} | {fmt_rate(B / roll_cpu)} | {fmt_rate(None if vm is None else B / vm)} "
+                     f"| {ratio} |")
     table = "\n".join(lines)
     versions = f"torch {torch.__version__}, torchrl {_version('torchrl')}, tensordict {_version('tensordict')}"
     if not args.skip_vmas:
@@ -205,7 +211,8 @@ def main() -> None:
     )
     body = (
         f"{header}\n\n{table}\n\n"
-        f"Scenario 3U2O, zero actions. env-steps = B × steps. `env.step` is timed alone in a loop of "
+        f"Scenario 3U2O, zero actions; backend `torch` is the tensor kernel (the default), `native` the "
+        f"compiled one (`SwarmAvoidanceEnv(backend=\"native\")`). env-steps = B × steps. `env.step` is timed alone in a loop of "
         f"`env.step` + `env.step_mdp` (no reset: finished episodes keep flying, which costs the same). "
         f"`rollout` = `env.rollout(T, policy, auto_reset=True, break_when_any_done=False)`, i.e. auto-reset "
         f"on (finished environments are reset inside the rollout) and the steps stacked into a `[B, T]` "

@@ -68,6 +68,8 @@ class EnvConfig:
     meet_time: list[float] = field(default_factory=lambda: [8.0, 16.0])
     approach_cone_deg: float = 60.0
     aim_jitter: float = 4.0
+    # "native": the compiled step (envs/native.py; CPU, built on first use), "torch": the tensor kernel
+    backend: str = "torch"
 
 
 @dataclass
@@ -228,7 +230,8 @@ def config_diff(saved: Any, requested: Any) -> list[str]:
 # made before it finds its finished runs. A key added later goes here with its neutral value.
 HASH_NEUTRAL: dict[str, Any] = {"algo.policy_delay": 1, "algo.buffer_steps": 0, "train.init_from": "",
                                  "exploration.agent_fraction": 1.0, "exploration.noise_correlation": 0.0,
-                                 "train.shield_other_turns": 1, "algo.critic_own_action": "heads"}
+                                 "train.shield_other_turns": 1, "algo.critic_own_action": "heads",
+                                 "env.backend": "torch"}
 
 
 def config_hash(cfg: Any) -> str:

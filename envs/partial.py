@@ -13,6 +13,9 @@ used to cost as much as a step of all B:
 - TorchRL's merge of the reset rows into the running tensordict (``torch.where`` with a
   bool mask over every leaf). :func:`merge_reset_rows` does the same with a copy and an
   ``index_copy`` per leaf.
+
+:func:`put_reset_rows` does that merge from the reset environments' rows alone, for
+``SwarmAvoidanceEnv.step_and_maybe_reset`` (the path of ``env.rollout`` with auto-reset).
 """
 from __future__ import annotations
 
@@ -53,9 +56,10 @@ class ResetObserver:
             self._small[size] = (small, BatchedKernel(self.rules, small, self.device))
         return self._small[size]
 
-    def observe(self, idx: torch.Tensor, steps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def observe(self, idx: torch.Tensor, steps: torch.Tensor, compact: bool = False
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Observation [B, n, V, 4, 2], visibility [B, n, V] and state [B, S] of the environments ``idx``
-        (a non-empty index tensor; the rows of the others are zero).
+        (a non-empty index tensor; the rows of the others are zero; with ``compact``, only their k rows).
 
         Needs ``heading_unit`` and the UAVs' displacements of the current state in ``ws``
         (``BatchedKernel.prepare_headings``); ``steps`` [B] are the running step counts.
@@ -70,6 +74,8 @@ class ResetObserver:
         obs, visible, state = kernel.observe(steps.index_select(0, cols))
         if small.batch != k:
             obs, visible, state = obs[:k], visible[:k], state[:k]
+        if compact:
+            return obs, visible, state
         B = ws.batch
         full = (torch.zeros(B, *obs.shape[1:], dtype=obs.dtype, device=self.device),
                 torch.zeros(B, *visible.shape[1:], dtype=visible.dtype, device=self.device),
@@ -79,10 +85,11 @@ class ResetObserver:
         return full
 
 
-def _mergeable(node: TensorDictBase, reset: TensorDictBase, skip: str | None = None) -> bool:
+def _mergeable(node: TensorDictBase, reset: TensorDictBase, skip: str | None = None, rows: bool = False) -> bool:
     """Whether :func:`merge_reset_rows` gives exactly what TorchRL's ``where`` merge gives: plain
     tensordicts and tensors, every key of ``reset`` also in ``node`` with the same dtype, shape and
-    device (``skip``: a key of ``node`` left out)."""
+    device (``skip``: a key of ``node`` left out; ``rows``: ``reset`` holds only the reset rows, so
+    only the shapes after the first dimension must agree)."""
     if type(node) is not TensorDict or type(reset) is not TensorDict or node.is_locked:
         return False
     keys = set(node.keys())
@@ -95,27 +102,31 @@ def _mergeable(node: TensorDictBase, reset: TensorDictBase, skip: str | None = N
         if type(val) is TensorDict:
             if other is None:
                 other = val.empty()
-            if not _mergeable(val, other):
+            if not _mergeable(val, other, rows=rows):
                 return False
         elif type(val) is not torch.Tensor:
             return False
         elif other is not None and (type(other) is not torch.Tensor or other.dtype != val.dtype
-                                    or other.shape != val.shape or other.device != val.device):
+                                    or _shape_differs(other, val, rows) or other.device != val.device):
             return False
     return True
 
 
-def _merge(node: TensorDict, reset: TensorDict, idx: torch.Tensor) -> None:
+def _shape_differs(reset_leaf: torch.Tensor, leaf: torch.Tensor, rows: bool) -> bool:
+    return reset_leaf.shape[1:] != leaf.shape[1:] if rows else reset_leaf.shape != leaf.shape
+
+
+def _merge(node: TensorDict, reset: TensorDict, idx: torch.Tensor, rows: bool = False) -> None:
     for key, val in list(node.items()):
         other = reset._get_str(key, None)
         if type(val) is TensorDict:
-            _merge(val, other if other is not None else val.empty(), idx)
+            _merge(val, other if other is not None else val.empty(), idx, rows)
             continue
         new = val.clone(memory_format=torch.contiguous_format)
         if other is None:
             new.index_fill_(0, idx, 0)  # TorchRL pads the keys the reset does not return with 0
         else:
-            new.index_copy_(0, idx, other.index_select(0, idx))
+            new.index_copy_(0, idx, other if rows else other.index_select(0, idx))
         node._set_str(key, new, inplace=False, validated=True)
 
 
@@ -132,3 +143,16 @@ def merge_reset_rows(tensordict: TensorDictBase, tensordict_reset: TensorDictBas
     reset = tensordict.pop("_reset")
     _merge(tensordict, tensordict_reset, reset.reshape(tensordict.batch_size[0], -1).any(-1).nonzero().squeeze(-1))
     return True
+
+
+def rows_mergeable(tensordict: TensorDictBase, rows: TensorDict) -> bool:
+    """Whether :func:`put_reset_rows` can put a reset's rows shaped like ``rows`` into ``tensordict``
+    with the same result as TorchRL's merge (the structures :func:`merge_reset_rows` handles)."""
+    return _mergeable(tensordict, rows, rows=True)
+
+
+def put_reset_rows(tensordict: TensorDict, rows: TensorDict, idx: torch.Tensor) -> None:
+    """Put ``rows`` (a reset's outputs for the environments ``idx`` only, batch ``[k]``) into
+    ``tensordict`` as new tensors, as :func:`merge_reset_rows` does with a full reset's outputs
+    (check the structures with :func:`rows_mergeable` first)."""
+    _merge(tensordict, rows, idx, rows=True)

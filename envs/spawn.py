@@ -51,10 +51,13 @@ class Spawner:
         return self.tables(sample_scenarios(k, rng=self.rng, device=self.device, **self.scenario_kwargs))
 
     def draw_some(self, k: int) -> dict[str, torch.Tensor]:
-        """``k`` scenarios for a partial reset, from the pool (drawn again in bulk when it runs out)."""
+        """``k`` scenarios for a partial reset, from the pool (drawn again in bulk when it runs out).
+
+        The pool holds 256 scenarios, or two batches' worth from B = 128 on: a draw costs some sixty
+        tensor operations whatever its size, and at B = 1024 a hundred environments finish per step."""
         pool = self.pool
         if pool is None or self.pool_next + k > pool["heading_plus_pi"].shape[-1]:
-            pool = self.pool = self.draw_all(max(k, 256, self.ws.batch // 4))
+            pool = self.pool = self.draw_all(max(k, 256, 2 * self.ws.batch))
             self.pool_next = 0
         a, b = self.pool_next, self.pool_next + k
         self.pool_next = b

@@ -19,6 +19,7 @@ METRIC_KEYS = ("min_dist_u2o", "min_dist_u2u", "collision", "success", "path_len
 _POSITIVE = ("arena_width", "arena_length", "dt", "uav_speed", "sensing_range", "d_obs", "d_v2v", "target_radius",
              "formation_spacing")
 _FINITE = ("r_collide", "r_target", "r_exit")
+BACKENDS = ("torch", "native")  # the batched tensor kernel, or the compiled one (envs/native.py)
 
 
 def _require(ok: bool, name: str, value, allowed: str) -> None:
@@ -69,6 +70,11 @@ def check_arguments(args: Mapping[str, Any]) -> int:
     _require(_is_number(cone) and 0 <= cone <= 180, "approach_cone_deg", cone, "a number in [0, 180]")
     _require(isinstance(meet, (tuple, list)) and len(meet) == 2 and all(_is_number(t) for t in meet)
              and 0 < meet[0] <= meet[1], "meet_time", meet, "(low, high) with 0 < low <= high")
+    _require(args["backend"] in BACKENDS, "backend", args["backend"], " | ".join(BACKENDS))
+    device = args["device"]
+    if args["backend"] == "native" and device is not None and torch.device(device).type != "cpu":
+        raise ValueError(f"SwarmAvoidanceEnv: backend='native' runs on the CPU; device={str(device)!r} is not "
+                         "allowed with it (use backend='torch' on other devices)")
     return int(batch_size[0])
 
 

@@ -10,6 +10,7 @@ parts together:
   access to it (``env.uav_pos``, ``env.get_state()``, ...);
 - ``kernel.py``: the batched step; ``_scalar.py``: the step at B = 1 on the CPU in plain
   Python floats (there a tensor operation costs the same for one element as for a thousand);
+  ``native.py``: the same step compiled (``backend="native"``, CPU);
 - ``spawn.py``: starting episodes from ``scenario.py``'s scenarios.
 
 See ``docs/environment.md`` for the observation layout, the rewards and the chosen open
@@ -26,7 +27,8 @@ from torchrl.envs import EnvBase
 
 from ._scalar import ScalarKernel
 from .kernel import BatchedKernel
-from .partial import ResetObserver, merge_reset_rows
+from .native import NativeKernel
+from .partial import ResetObserver, merge_reset_rows, put_reset_rows, rows_mergeable
 from .physics import wrap_angle
 from .render import render_scene
 from .rules import TaskRules
@@ -110,6 +112,7 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         approach_cone_deg: float = 60.0,
         aim_jitter: float = 4.0,
         record_trajectories: bool = False,
+        backend: str = "torch",
         device: torch.device | str | None = "cpu",
         seed: int | None = None,
     ) -> None:
@@ -144,10 +147,13 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         self._ws = Workspace(self.rules, n_uavs, n_obstacles, n_waypoints, B, self.device)
         self._ws.refresh_arrival()
         self._kernel = BatchedKernel(self.rules, self._ws, self.device)
-        # B = 1 on the CPU: step in plain Python floats, several times faster than a hundred
-        # tensor operations on one element each; same rules, same state
+        # "native": the step compiled (built on first use; CPU only), the same formulas in one pass per
+        # environment; "torch": the batched tensor kernel, and at B = 1 on the CPU the step in plain
+        # Python floats (several times faster than a hundred tensor operations on one element each)
+        self.backend = backend
+        self._native = NativeKernel(self.rules, self._ws, self.device) if backend == "native" else None
         self._scalar = ScalarKernel(self.rules, self._ws, n_uavs, n_obstacles, self.state_dim)
-        self.use_scalar_step = B == 1 and self.device.type == "cpu"
+        self.use_scalar_step = B == 1 and self.device.type == "cpu" and backend == "torch"
         self._rng = torch.Generator(device=self.device)
         self._spawn = Spawner(self.rules, self._ws, self._rng, self.device, self.scenario_kwargs)
         self._reset_observer = ResetObserver(self.rules, self._ws, self.device)
@@ -156,6 +162,7 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         # always replaced, never written in place, so a tensordict returned earlier keeps
         # the values it was returned with
         self._metric = self._zero_metrics()
+        self._rows_template: TensorDict | None = None
         self.history: list[dict[str, torch.Tensor]] = []
 
     @property
@@ -194,9 +201,14 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
     def observe(self) -> TensorDict:
         """The observation of the current state without stepping: ``("agents", "observation" | "visible")``,
         ``"state"`` and ``"metrics"`` (useful after setting positions or headings through the properties)."""
-        self._kernel.prepare_observation()
-        obs, visible, state = self._kernel.observe(self._metric["steps"])
+        obs, visible, state = self._observe_all()
         return self._pack({"observation": obs, "visible": visible}, {"state": state})
+
+    def _observe_all(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if self._native is not None:
+            return self._native.observe(self._metric["steps"])
+        self._kernel.prepare_observation()
+        return self._kernel.observe(self._metric["steps"])
 
     # ------------------------------------------------------------------ TorchRL API
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
@@ -216,22 +228,17 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         else:
             idx = mask.nonzero().squeeze(-1)
             if idx.numel():
-                t = self._spawn.draw_some(idx.numel())
-                self._spawn.write(t, idx)
-                self._metric = {
-                    key: (val.index_copy(0, idx, t[key]) if key in ("min_dist_u2u", "min_dist_u2o")
-                          else val.index_fill(0, idx, 0))
-                    for key, val in self._metric.items()
-                }
-        if not full and self._reset_observer.worthwhile(idx.numel()):
+                self._begin_episodes(idx)
+        if not full and not idx.numel():
+            obs, visible, state = self._no_observation()
+        elif not full and self._native is not None:
+            obs, visible, state = self._native.observe(self._metric["steps"], idx)
+        elif not full and self._reset_observer.worthwhile(idx.numel()):
             # only the reset rows are used (TorchRL keeps the others from the step): observe just those
             self._kernel.prepare_headings()
             obs, visible, state = self._reset_observer.observe(idx, self._metric["steps"])
-        elif full or idx.numel():
-            self._kernel.prepare_observation()
-            obs, visible, state = self._kernel.observe(self._metric["steps"])
         else:
-            obs, visible, state = self._no_observation()
+            obs, visible, state = self._observe_all()
         if self.record_trajectories and (full or bool(mask[0])):
             self.history = []
             self._record()
@@ -240,6 +247,73 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
             {"observation": obs, "visible": visible, "individual_reward": torch.zeros(B, n, 1, device=dev)},
             {"state": state, "done": false, "terminated": false.clone(), "truncated": false.clone()},
         )
+
+    def step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+        """TorchRL's step and partial reset (what ``rollout`` with auto-reset and collectors call), with the
+        finished environments' new episodes written straight into the next root tensordict.
+
+        The same result as ``EnvBase.step_and_maybe_reset`` (``tests/test_env_partial_reset.py``), without
+        a full-batch reset tensordict to build and merge; anything but the plain case (hooks, recorded
+        trajectories, other devices, tensordicts of other types) takes TorchRL's path.
+        """
+        if (self._post_step_mdp_hooks is not None or self.record_trajectories or tensordict.device != self.device
+                or self.__dict__.get("_torchrl_native_autoreset", False) or self.reset_keys != ["_reset"]):
+            return super().step_and_maybe_reset(tensordict)
+        tensordict = self.step(tensordict)
+        root = self._step_mdp(tensordict)
+        done = root._get_str("done", None) if type(root) is TensorDict else None
+        if done is None or done.shape != self._done_shape:
+            return tensordict, self.maybe_reset(root)
+        if not bool(done.any()):
+            return tensordict, root
+        if bool(done.all()) or not rows_mergeable(root, self._reset_rows_template()):
+            return tensordict, self.maybe_reset(root)  # a full reset, or unusual structures: TorchRL's merge
+        idx = done.view(-1).nonzero().squeeze(-1)
+        put_reset_rows(root, self._start_episodes(idx), idx)
+        return tensordict, root
+
+    def _reset_rows_template(self) -> TensorDict:
+        """The structure of :meth:`_start_episodes`'s output (no rows), to check a root tensordict against."""
+        if self._rows_template is None:
+            obs, visible, state = self._no_observation()
+            self._rows_template = self._reset_rows(obs[:0], visible[:0], state[:0],
+                                                   {key: val[:0] for key, val in self._metric.items()})
+        return self._rows_template
+
+    def _start_episodes(self, idx: torch.Tensor) -> TensorDict:
+        """New episodes in the environments ``idx`` (a non-empty index tensor); their reset outputs, k rows."""
+        self._begin_episodes(idx)
+        steps = self._metric["steps"]
+        if self._native is not None:
+            obs, visible, state = self._native.observe(steps, idx, compact=True)
+        elif self._reset_observer.worthwhile(idx.numel()):
+            self._kernel.prepare_headings()
+            obs, visible, state = self._reset_observer.observe(idx, steps, compact=True)
+        else:
+            obs, visible, state = (x.index_select(0, idx) for x in self._observe_all())
+        return self._reset_rows(obs, visible, state, {key: val.index_select(0, idx) for key, val in self._metric.items()})
+
+    def _begin_episodes(self, idx: torch.Tensor) -> None:
+        """Scenarios from the pool for the environments ``idx``, and their running metrics restarted."""
+        t = self._spawn.draw_some(idx.numel())
+        self._spawn.write(t, idx)
+        self._metric = {
+            key: (val.index_copy(0, idx, t[key]) if key in ("min_dist_u2u", "min_dist_u2o") else val.index_fill(0, idx, 0))
+            for key, val in self._metric.items()
+        }
+
+    def _reset_rows(self, obs: torch.Tensor, visible: torch.Tensor, state: torch.Tensor,
+                    metrics: dict[str, torch.Tensor]) -> TensorDict:
+        """A reset's outputs for k environments, as a tensordict of batch [k]."""
+        k, dev = obs.shape[0], self.device
+        false = torch.zeros(k, 1, dtype=torch.bool, device=dev)
+        agents = {"observation": obs, "visible": visible,
+                  "individual_reward": torch.zeros(k, self.n_uavs, 1, device=dev)}
+        return TensorDict._new_unsafe({
+            "agents": TensorDict._new_unsafe(agents, batch_size=torch.Size((k, self.n_uavs)), device=dev),
+            "metrics": TensorDict._new_unsafe(metrics, batch_size=torch.Size((k,)), device=dev),
+            "state": state, "done": false, "terminated": false.clone(), "truncated": false.clone(),
+        }, batch_size=torch.Size((k,)), device=dev)
 
     def _no_observation(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Zero observation, visibility and state: the rows of a partial reset that resets nothing."""
@@ -288,7 +362,8 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
                 partial = None
             else:
                 snap = self._snapshot()
-        out, self._metric = self._kernel.step(action, self._metric)
+        kernel = self._kernel if self._native is None else self._native
+        out, self._metric = kernel.step(action, self._metric)
         if snap is not None:
             self._restore(snap, ~partial)
         return out

@@ -8,6 +8,7 @@ from __future__ import annotations
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import _update_during_reset
 
 from code_torchrl.envs import SwarmAvoidanceEnv
@@ -107,3 +108,43 @@ def test_column_writes_equal_indexed_assignment():
                  "turn_scale", "step_length", "present", "pair_penalty", "wp_not_last", "obstacle_vel", "state"):
         assert torch.equal(getattr(a._ws, name), getattr(ws, name)), name
     assert rules is b.rules
+
+
+@pytest.mark.parametrize("backend", ["torch", "native"])
+@pytest.mark.parametrize("B", [1, 5, 64, 256])
+def test_step_and_maybe_reset_equals_torchrls(backend, B):
+    """The direct step-and-reset of ``env.rollout`` and the collectors gives, step after step, the
+    tensordicts TorchRL's generic ``EnvBase.step_and_maybe_reset`` gives (two envs, same seed)."""
+    direct, generic = (SwarmAvoidanceEnv(3, 2, batch_size=B, seed=4, backend=backend) for _ in range(2))
+    gen = torch.Generator().manual_seed(0)
+    ta, tb = direct.reset(), generic.reset()
+    resets = 0
+    for _ in range(70):
+        action = torch.rand(B, 3, 1, generator=gen) * 2 - 1
+        ta["agents", "action"], tb["agents", "action"] = action, action.clone()
+        out_a, ta = direct.step_and_maybe_reset(ta)
+        out_b, tb = EnvBase.step_and_maybe_reset(generic, tb)
+        resets += int(out_a["next", "done"].sum())
+        for x, y in ((out_a, out_b), (ta, tb)):
+            assert set(x.keys(True, True)) == set(y.keys(True, True))
+            for key in y.keys(True, True):
+                assert x[key].dtype == y[key].dtype and torch.equal(x[key], y[key]), key
+    assert resets > B  # partial (and, at B = 1, full) resets happened
+
+
+def test_step_and_maybe_reset_keeps_other_keys_like_torchrl():
+    """A key the policy adds is carried to the next root and zeroed in the reset rows, as TorchRL does."""
+    B = 64
+    direct, generic = (SwarmAvoidanceEnv(2, 1, batch_size=B, seed=2) for _ in range(2))
+    ta, tb = direct.reset(), generic.reset()
+    zeroed = False
+    for step in range(25):
+        for td in (ta, tb):
+            td["agents", "action"] = torch.full((B, 2, 1), 0.3)
+            td["hidden"] = torch.full((B, 4), float(step + 1))
+        out_a, ta = direct.step_and_maybe_reset(ta)
+        out_b, tb = EnvBase.step_and_maybe_reset(generic, tb)
+        for key in tb.keys(True, True):
+            assert torch.equal(ta[key], tb[key]), key
+        zeroed = zeroed or bool((ta["hidden"] == 0).any())
+    assert zeroed  # some environments were reset

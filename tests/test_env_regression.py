@@ -1,8 +1,9 @@
 """The environment's two step kernels against the task's rules (``envs/rules.py``).
 
 ``SwarmAvoidanceEnv`` runs the rules through a batched kernel (``envs/kernel.py``, batch-last
-workspace, every swept distance in one gather) and, at B = 1 on the CPU, a kernel in plain
-Python floats (``envs/_scalar.py``). ``TaskRules.step`` is the same task written for reading,
+workspace, every swept distance in one gather), at B = 1 on the CPU a kernel in plain
+Python floats (``envs/_scalar.py``), and with ``backend="native"`` a compiled one
+(``envs/native_kernel.cpp``). ``TaskRules.step`` is the same task written for reading,
 batch first. Here both kernels start from random states (put in with ``env.set_state``)
 and from seeded resets, get the same actions as the rules, and every output must agree
 to float32 rounding: one step from many random states (every registered reward mode,
@@ -105,16 +106,19 @@ RANDOM_CASES = [
 
 @pytest.mark.parametrize("reward", sorted(REWARD_MODES))
 @pytest.mark.parametrize("n,m,options", RANDOM_CASES)
-@pytest.mark.parametrize("backend", ["batched", "scalar"])
+@pytest.mark.parametrize("backend", ["batched", "scalar", "native"])
 def test_kernels_follow_the_rules_from_random_states(backend, n, m, options, reward):
     B, steps = 64, 3
-    env = SwarmAvoidanceEnv(n, m, batch_size=B if backend == "batched" else 1, reward=reward, seed=0, **options)
+    if backend == "native" and reward not in ("ave", "min"):
+        pytest.skip("registered reward modes run on the tensor backend only")
+    env = SwarmAvoidanceEnv(n, m, batch_size=1 if backend == "scalar" else B, reward=reward, seed=0,
+                            backend="native" if backend == "native" else "torch", **options)
     assert env.use_scalar_step == (backend == "scalar")
     W = env.n_waypoints
     g = torch.Generator().manual_seed(n * 10 + m)
     start = random_state(env.rules, n, m, W, B, g)
     events = torch.zeros(5, dtype=torch.long)  # collisions, arrivals, waypoint advances, episode ends, successes
-    for rows in [slice(None)] if backend == "batched" else [slice(b, b + 1) for b in range(0, B, 4)]:
+    for rows in [slice(b, b + 1) for b in range(0, B, 4)] if backend == "scalar" else [slice(None)]:
         state = take(start, rows)
         env.reset()
         env.set_state(state)
@@ -160,10 +164,11 @@ EPISODE_CASES = [
 ]
 
 
+@pytest.mark.parametrize("backend", ["torch", "native"])
 @pytest.mark.parametrize("n,m,kwargs,policy,B,T", EPISODE_CASES)
-def test_kernels_follow_the_rules_over_an_episode(n, m, kwargs, policy, B, T):
+def test_kernels_follow_the_rules_over_an_episode(n, m, kwargs, policy, B, T, backend):
     """From a seeded reset the rules carry their own state: drift over the episode would show."""
-    env = SwarmAvoidanceEnv(n, m, batch_size=B, seed=11, **kwargs)
+    env = SwarmAvoidanceEnv(n, m, batch_size=B, seed=11, backend=backend, **kwargs)
     td = env.reset()
     state, metrics = env.get_state(), env.metric
     seen = env.rules.observe(state)

@@ -84,11 +84,11 @@ def test_wheel_layout(wheel: Path):
     for bad in ("envs/", "losses/", "conf/"):
         assert not any(n.startswith(bad) for n in names), f"wheel installs a top-level {bad!r}"
 
-    # Every Python module and every YAML config of the source folders is shipped.
+    # Every Python module, YAML config and C++ source of the source folders is shipped.
     missing = []
     for folder, target in PACKAGE_DIRS.items():
         for f in (REPO / folder).rglob("*"):
-            if "__pycache__" in f.parts or f.suffix not in {".py", ".yaml"}:
+            if "__pycache__" in f.parts or f.suffix not in {".py", ".yaml", ".cpp"}:
                 continue
             rel = f.relative_to(REPO / folder).as_posix()
             if f"{target}/{rel}" not in names:

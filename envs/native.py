@@ -1,0 +1,92 @@
+"""The compiled step (``SwarmAvoidanceEnv(backend="native")``): ``native_kernel.cpp``, built on first use.
+
+The batched tensor kernel (``envs/kernel.py``) runs about a hundred tensor operations per
+step and copies its batch-last results into batch-first outputs; the compiled kernel steps
+each environment in one pass over its few dozen numbers, straight into the outputs
+(``docs/performance.md`` has the numbers). Same formulas, same workspace, so everything
+else (resets, the state properties, the partial-step mask) is shared with the default
+backend; the outputs agree with it to float32 rounding (``tests/test_env_native.py``).
+
+Built with :func:`torch.utils.cpp_extension.load`, which caches the build per source and
+machine under ``TORCH_EXTENSIONS_DIR`` (by default ``~/.cache/torch_extensions``) and locks
+it against concurrent builds (two training processes starting at once build it once).
+Needs a C++ compiler and ninja; the default backend needs neither.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from types import ModuleType
+
+import torch
+
+from .rules import TaskRules
+from .specs import METRIC_KEYS
+from .workspace import Workspace
+
+SOURCE = Path(__file__).with_name("native_kernel.cpp")
+_EXTENSION: ModuleType | None = None
+
+
+def load_extension() -> ModuleType:
+    """The compiled module (built the first time on this machine, then loaded from the cache)."""
+    global _EXTENSION
+    if _EXTENSION is None:
+        from torch.utils.cpp_extension import load
+
+        try:
+            _EXTENSION = load(name="code_torchrl_swarm_kernel", sources=[str(SOURCE)],
+                              extra_cflags=["-O3", "-ffp-contract=off"], verbose=False)
+        except Exception as err:  # noqa: BLE001 (compiler missing, ninja missing, build error: one line either way)
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise RuntimeError(f"SwarmAvoidanceEnv: backend='native' could not be built ({first}); allowed: "
+                               "backend='torch', or a machine with a C++ compiler and ninja") from None
+    return _EXTENSION
+
+
+def check_native(rules: TaskRules, device: torch.device) -> None:
+    """One-line refusal of what the compiled kernel does not do (before anything is built); the env's
+    arguments check refuses other devices."""
+    if device.type != "cpu":
+        raise ValueError(f"NativeKernel: device={str(device)!r} is invalid; allowed: cpu")
+    if rules.reward not in ("ave", "min"):
+        raise ValueError(f"SwarmAvoidanceEnv: reward={rules.reward!r} is not compiled into backend='native'; "
+                         "allowed with it: ave | min (registered reward modes run with backend='torch')")
+
+
+class NativeKernel:
+    """Steps and observes the environments held in ``ws`` by the rules ``rules``, compiled
+    (the interface of :class:`~code_torchrl.envs.kernel.BatchedKernel`)."""
+
+    def __init__(self, rules: TaskRules, ws: Workspace, device: torch.device) -> None:
+        check_native(rules, device)
+        c = ws.const
+        n, m = ws.uav_xy.shape[0], ws.obstacle_xy.shape[0]
+        ints = [n, m, ws.n_waypoints, ws.state.shape[0], int(rules.fov_deg < 360), int(rules.reward == "min"),
+                int(rules.reward_direction == "target"), int(rules.timeout == "terminate"),
+                int(rules.leave_arena == "terminate"), int(rules.absorbing_success), int(rules.observe_time),
+                rules.max_steps]
+        # float32 constants as the batched kernel holds them (the compiled code rounds each double once)
+        inv_arena = ws.inv_arena.view(-1).tolist()
+        offsets = ws.heading_offsets.view(-1).tolist()
+        floats = [c["range2"].item(), c["cos_half_fov"].item(), c["inv_range"].item(), c["inv_speed_dt"].item(),
+                  c["target_r2"].item(), *ws.safety2.view(-1).tolist(), *rules.arena, *inv_arena, rules.r_energy,
+                  rules.r_collide, rules.r_target, rules.r_exit, rules.no_pair, c["inv_n"].item(),
+                  c["two_pi"].item(), *offsets, -1.0 / rules.max_steps]
+        tensors = [ws.objects, ws.heading_plus_pi, ws.heading_unit, ws.arrived, ws.active, ws.turn_scale,
+                   ws.step_length, ws.wp_not_last, ws.wp_index, ws.current_wp, ws.waypoints, ws.present,
+                   ws.pair_penalty, ws.state]
+        self._kernel = load_extension().Kernel(ints, floats, tensors)
+
+    def step(self, action: torch.Tensor, metric: dict[str, torch.Tensor]) -> tuple[dict, dict[str, torch.Tensor]]:
+        """Advance every environment by one step with ``action`` [B, n] (finite); the outputs and the new metrics."""
+        out = self._kernel.step(action.to(torch.float32).contiguous(), [metric[k].contiguous() for k in METRIC_KEYS])
+        outputs = dict(zip(("observation", "visible", "state", "done", "terminated", "truncated", "individual_reward",
+                            "reward"), out[:8]))
+        return outputs, dict(zip(METRIC_KEYS, out[8:]))
+
+    def observe(self, steps: torch.Tensor, idx: torch.Tensor | None = None, compact: bool = False
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Observation [B, n, V, 4, 2], visibility [B, n, V] and state [B, S] of the current state, of every
+        environment or of the environments ``idx`` (the other rows zero; with ``compact``, only their k rows)."""
+        obs, visible, state = self._kernel.observe(steps.contiguous(), idx, compact)
+        return obs, visible, state
