@@ -7,7 +7,7 @@ replaces the shared tuning's only when its score is higher by more than ``--marg
 the best such point wins (the rule written in ``conf/experiment/tuning_search.yaml`` before the
 runs). Prints one row per algorithm: every point's score and the chosen point.
 
-    python bench/tuning_choice.py runs/tuning_search [--json docs/figures/tuning_search.json] [--write-tuning conf]
+    python bench/tuning_choice.py runs/tuning_search [--json docs/figures/tuning_search.json] [--write-tuning conf] [--per-seed]
 
 ``--write-tuning CONF`` writes the choice as a tuning: ``CONF/tuning/searched.yaml`` and, for each
 algorithm whose choice is not the shared point, ``CONF/tuning_keys/searched_<algo>.yaml`` with its
@@ -45,7 +45,10 @@ def choose(scores: dict[tuple[float, float], float], margin: float) -> tuple[flo
 
 
 def write_tuning(conf: Path, choices: dict[str, tuple[float, float]], sweep: Path) -> list[Path]:
-    """``tuning=searched``: the group file, and the keys of every algorithm the search moved off the shared point."""
+    """``tuning=searched``: the group file, and the keys of every algorithm the search moved off the shared point.
+
+    The choice is written whole: an algorithm the search keeps at the shared point loses the keys an
+    earlier choice wrote for it (otherwise they would still apply)."""
     written = [conf / "tuning" / "searched.yaml"]
     written[0].parent.mkdir(parents=True, exist_ok=True)
     written[0].write_text(
@@ -55,9 +58,10 @@ def write_tuning(conf: Path, choices: dict[str, tuple[float, float]], sweep: Pat
         "# algorithms it moved off the shared point; every other algorithm keeps the shared tuning.\n")
     (conf / "tuning_keys").mkdir(parents=True, exist_ok=True)
     for name, (actor_lr, critic_lr) in sorted(choices.items()):
-        if (actor_lr, critic_lr) == SHARED:
-            continue
         path = conf / "tuning_keys" / f"searched_{name}.yaml"
+        if (actor_lr, critic_lr) == SHARED:
+            path.unlink(missing_ok=True)
+            continue
         path.write_text(f"# tuning=searched for algo={name} (bench/tuning_choice.py)\n"
                         f"actor_lr: {actor_lr:g}\ncritic_lr: {critic_lr:g}\n")
         written.append(path)
@@ -71,12 +75,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--margin", type=float, default=0.05, help="how much a point must beat the shared one by")
     parser.add_argument("--json", type=Path, help="every score and the choices")
     parser.add_argument("--write-tuning", type=Path, metavar="CONF", help="write the choice as tuning=searched under CONF")
+    parser.add_argument("--per-seed", action="store_true",
+                        help="also print every point's per-seed scores and their standard deviation")
     args = parser.parse_args(argv)
     if not args.sweep.is_dir():
         parser.error(f"sweep={str(args.sweep)!r} is not a folder; allowed: the tuning search's sweep folder")
     runs = [run for run in find_runs(args.sweep) if run.summary is not None]
     per_seed: dict[str, dict[tuple[float, float], list[float]]] = {}
-    for run in runs:
+    for run in sorted(runs, key=lambda r: int(r.config.get("seed", 0))):
         value = score(run, args.last)
         if value is not None:
             per_seed.setdefault(run.algo, {}).setdefault(point_of(run), []).append(value)
@@ -100,6 +106,16 @@ def main(argv: list[str] | None = None) -> None:
         label = note if chosen is None else f"{chosen[0]:g} / {chosen[1]:g}" + (" (shared)" if chosen == SHARED else "")
         print(f"| {algo} | " + " | ".join(cells) + f" | {label} |")
         choices[algo] = chosen
+    if args.per_seed:
+        print("\n| algorithm | " + " | ".join(f"{a:g} / {c:g}: per seed (sd)" for a, c in points) + " |")
+        print("|---|" + "---|" * len(points))
+        for algo in sorted(per_seed):
+            cells = []
+            for p in points:
+                values = per_seed[algo].get(p, [])
+                spread = f" ({statistics.stdev(values):.2f})" if len(values) > 1 else ""
+                cells.append(", ".join(f"{v:.2f}" for v in values) + spread if values else "—")
+            print(f"| {algo} | " + " | ".join(cells) + " |")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({

@@ -6,7 +6,7 @@ defaults:
   - algo: code
   - learner: td3         # td3 | paper (conf/learner/): the paper's learner switches TD3's stabilisers off
   - optional learner_keys@algo: ${learner}_${algo}  # what that choice sets for the chosen algorithm, if anything
-  - tuning: shared       # shared | legacy (conf/tuning/): one setting for every algorithm, or the earlier per-algorithm ones
+  - tuning: shared       # shared | searched | legacy (conf/tuning/): one setting for every algorithm, the search's choice, or the earlier per-algorithm ones
   - optional tuning_keys@algo: ${tuning}_${algo}    # what that choice sets for the chosen algorithm, if anything
   - override hydra/job_logging: delayed  # the log file only appears once something is logged
   - _self_

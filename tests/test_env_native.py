@@ -10,7 +10,7 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from code_torchrl.envs import SwarmAvoidanceEnv, register_reward_mode
+from code_torchrl.envs import SwarmAvoidanceEnv
 from code_torchrl.envs.rules import REWARD_MODES
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -79,12 +79,11 @@ def test_native_env_passes_torchrls_spec_check():
     check_env_specs(SwarmAvoidanceEnv(3, 2, batch_size=8, seed=0, backend="native"))
 
 
-def test_bad_backends_are_refused_in_one_line():
+def test_bad_backends_are_refused_in_one_line(monkeypatch):
     with pytest.raises(ValueError, match=r"backend='cuda' is invalid; allowed: torch \| native"):
         SwarmAvoidanceEnv(2, 1, backend="cuda")
     name = "native_test_median"
-    if name not in REWARD_MODES:
-        register_reward_mode(name, lambda r: r.median(-1).values)
+    monkeypatch.setitem(REWARD_MODES, name, lambda r: r.median(-1).values)  # registered for this test only
     with pytest.raises(ValueError, match="is not compiled into backend='native'; allowed with it: ave | min"):
         SwarmAvoidanceEnv(2, 1, reward=name, backend="native")
     with pytest.raises(ValueError, match="backend='native' runs on the CPU"):

@@ -59,10 +59,12 @@ def test_the_choice_is_written_as_a_tuning_hydra_composes(tmp_path, capsys):
     bench.main([str(tmp_path), "--write-tuning", str(conf)])
     assert sorted(p.name for p in conf.rglob("*.yaml")) == ["searched.yaml", "searched_vdn.yaml"]  # code stays shared
     assert yaml.safe_load((conf / "tuning_keys" / "searched_vdn.yaml").read_text()) == {"actor_lr": 1e-3, "critic_lr": 2e-3}
+    # written into a copy of the shipped configs, the choice replaces the shipped one whole
     tree = tmp_path / "tree"
     shutil.copytree(Path(shipped.__file__).parent, tree)
-    for path in conf.rglob("*.yaml"):
-        shutil.copy(path, tree / path.relative_to(conf))
+    (tree / "tuning_keys" / "searched_code.yaml").write_text("actor_lr: 0.123\ncritic_lr: 0.456\n")  # an earlier choice
+    bench.main([str(tmp_path), "--write-tuning", str(tree)])
+    assert not (tree / "tuning_keys" / "searched_code.yaml").exists()
     register_configs()
     with initialize_config_dir(config_dir=str(tree), version_base="1.3"):
         vdn = compose("config", overrides=["algo=vdn", "tuning=searched"])
@@ -74,3 +76,11 @@ def test_an_empty_folder_is_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         bench.main([str(tmp_path)])
     assert "holds no finished run" in capsys.readouterr().err.splitlines()[-1]
+
+
+def test_per_seed_scores_are_listed_in_seed_order(tmp_path, capsys):
+    fake_run(tmp_path, "vdn", 5e-4, 1e-3, [0.6, 0.6, 0.6], seed=1)
+    fake_run(tmp_path, "vdn", 5e-4, 1e-3, [0.2, 0.2, 0.2], seed=0)
+    bench.main([str(tmp_path), "--per-seed"])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-1] == "| vdn | 0.20, 0.60 (0.28) |"

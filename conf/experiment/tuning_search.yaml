@@ -1,10 +1,10 @@
 # @package _global_
 # The tuning search of the comparison: the same small grid for every algorithm, on 2U1O r_ave,
-# one seed, 1500 episodes (ε over 1000), no shield: the two learning rates at the shared
-# tuning's values (5e-4, 1e-3) and at the four corners of halving and doubling each
-# (conf/lr/), five runs per algorithm.
-#   code-train -m +experiment=tuning_search hydra/launcher=local_parallel     # 50 runs
-#   python bench/tuning_choice.py runs/tuning_search
+# 1500 episodes (ε over 1000), no shield: the two learning rates at the shared tuning's values
+# (5e-4, 1e-3) and at the four corners of halving and doubling each (conf/lr/), five points per
+# algorithm, one seed here and three for the reported choice (a point scores its seeds' mean).
+#   code-train -m +experiment=tuning_search seed=0,1,2 hydra/launcher=local_parallel     # 150 runs
+#   python bench/tuning_choice.py runs/tuning_search --write-tuning conf               # tuning=searched
 # The rule, fixed before the runs: an algorithm's score is its mean validation success over the
 # last three validations (episodes 1000, 1250, 1500); a point replaces the shared one only when
 # its score is higher by more than 0.05 (one seed's noise), and then the best one wins.
