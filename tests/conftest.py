@@ -22,3 +22,19 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
+
+
+def native_toolchain_missing() -> str:
+    """Why the compiled step (``backend="native"``) cannot be built here, or "" when it can."""
+    import shutil
+
+    missing = [tool for tool in ("c++", "ninja") if shutil.which(tool) is None]
+    return f"no {' and no '.join(missing)} on PATH: backend='native' cannot be built here" if missing else ""
+
+
+@pytest.fixture
+def native_toolchain():
+    """Skip (saying why) where the machine has no C++ compiler or ninja to build the compiled step."""
+    reason = native_toolchain_missing()
+    if reason:
+        pytest.skip(reason)

@@ -28,6 +28,7 @@ def _pair(n, m, kwargs, B, seed=3):
     return (SwarmAvoidanceEnv(n, m, batch_size=B, seed=seed, backend=backend, **kwargs) for backend in ("torch", "native"))
 
 
+@pytest.mark.usefixtures("native_toolchain")
 @pytest.mark.parametrize("B", [1, 7, 64])
 @pytest.mark.parametrize("n,m,kwargs", CASES)
 def test_rollouts_agree_with_the_tensor_backend(n, m, kwargs, B):
@@ -54,6 +55,7 @@ def test_rollouts_agree_with_the_tensor_backend(n, m, kwargs, B):
     assert bool(a["next", "done"].any())
 
 
+@pytest.mark.usefixtures("native_toolchain")
 def test_state_properties_and_partial_steps_agree():
     B = 32
     ref, nat = _pair(3, 2, {"n_waypoints": 2}, B, seed=5)
@@ -75,6 +77,7 @@ def test_state_properties_and_partial_steps_agree():
                                atol=2e-5, rtol=0)
 
 
+@pytest.mark.usefixtures("native_toolchain")
 def test_native_env_passes_torchrls_spec_check():
     check_env_specs(SwarmAvoidanceEnv(3, 2, batch_size=8, seed=0, backend="native"))
 
@@ -88,3 +91,14 @@ def test_bad_backends_are_refused_in_one_line(monkeypatch):
         SwarmAvoidanceEnv(2, 1, reward=name, backend="native")
     with pytest.raises(ValueError, match="backend='native' runs on the CPU"):
         SwarmAvoidanceEnv(2, 1, backend="native", device="meta")
+
+
+def test_a_machine_without_the_toolchain_gets_one_line(monkeypatch, tmp_path):
+    from code_torchrl.envs import native
+
+    monkeypatch.setattr(native, "_EXTENSION", None)  # as on a machine where it was never built:
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))  # no cached build, and no tools to build it
+    monkeypatch.setenv("PATH", "")
+    with pytest.raises(RuntimeError, match=r"^SwarmAvoidanceEnv: backend='native' could not be built \(.*\); "
+                                           r"allowed: backend='torch', or a machine with a C\+\+ compiler and ninja$"):
+        SwarmAvoidanceEnv(2, 1, backend="native")

@@ -112,9 +112,11 @@ def test_column_writes_equal_indexed_assignment():
 
 @pytest.mark.parametrize("backend", ["torch", "native"])
 @pytest.mark.parametrize("B", [1, 5, 64, 256])
-def test_step_and_maybe_reset_equals_torchrls(backend, B):
+def test_step_and_maybe_reset_equals_torchrls(backend, B, request):
     """The direct step-and-reset of ``env.rollout`` and the collectors gives, step after step, the
     tensordicts TorchRL's generic ``EnvBase.step_and_maybe_reset`` gives (two envs, same seed)."""
+    if backend == "native":
+        request.getfixturevalue("native_toolchain")
     direct, generic = (SwarmAvoidanceEnv(3, 2, batch_size=B, seed=4, backend=backend) for _ in range(2))
     gen = torch.Generator().manual_seed(0)
     ta, tb = direct.reset(), generic.reset()

@@ -107,10 +107,12 @@ RANDOM_CASES = [
 @pytest.mark.parametrize("reward", sorted(REWARD_MODES))
 @pytest.mark.parametrize("n,m,options", RANDOM_CASES)
 @pytest.mark.parametrize("backend", ["batched", "scalar", "native"])
-def test_kernels_follow_the_rules_from_random_states(backend, n, m, options, reward):
+def test_kernels_follow_the_rules_from_random_states(backend, n, m, options, reward, request):
     B, steps = 64, 3
     if backend == "native" and reward not in ("ave", "min"):
         pytest.skip("registered reward modes run on the tensor backend only")
+    if backend == "native":
+        request.getfixturevalue("native_toolchain")
     env = SwarmAvoidanceEnv(n, m, batch_size=1 if backend == "scalar" else B, reward=reward, seed=0,
                             backend="native" if backend == "native" else "torch", **options)
     assert env.use_scalar_step == (backend == "scalar")
@@ -166,8 +168,10 @@ EPISODE_CASES = [
 
 @pytest.mark.parametrize("backend", ["torch", "native"])
 @pytest.mark.parametrize("n,m,kwargs,policy,B,T", EPISODE_CASES)
-def test_kernels_follow_the_rules_over_an_episode(n, m, kwargs, policy, B, T, backend):
+def test_kernels_follow_the_rules_over_an_episode(n, m, kwargs, policy, B, T, backend, request):
     """From a seeded reset the rules carry their own state: drift over the episode would show."""
+    if backend == "native":
+        request.getfixturevalue("native_toolchain")
     env = SwarmAvoidanceEnv(n, m, batch_size=B, seed=11, backend=backend, **kwargs)
     td = env.reset()
     state, metrics = env.get_state(), env.metric
