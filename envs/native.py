@@ -88,5 +88,4 @@ class NativeKernel:
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Observation [B, n, V, 4, 2], visibility [B, n, V] and state [B, S] of the current state, of every
         environment or of the environments ``idx`` (the other rows zero; with ``compact``, only their k rows)."""
-        obs, visible, state = self._kernel.observe(steps.contiguous(), idx, compact)
-        return obs, visible, state
+        return tuple(self._kernel.observe(steps.contiguous(), idx, compact))

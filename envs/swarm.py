@@ -212,8 +212,7 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
 
     # ------------------------------------------------------------------ TorchRL API
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
-        B, n = self.batch_size[0], self.n_uavs
-        dev = self.device
+        B = self.batch_size[0]
         mask = None
         if tensordict is not None:
             mask = tensordict.get("_reset", None)
@@ -242,11 +241,7 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         if self.record_trajectories and (full or bool(mask[0])):
             self.history = []
             self._record()
-        false = torch.zeros(B, 1, dtype=torch.bool, device=dev)
-        return self._pack(
-            {"observation": obs, "visible": visible, "individual_reward": torch.zeros(B, n, 1, device=dev)},
-            {"state": state, "done": false, "terminated": false.clone(), "truncated": false.clone()},
-        )
+        return self._reset_rows(obs, visible, state, dict(self._metric))
 
     def step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
         """TorchRL's step and partial reset (what ``rollout`` with auto-reset and collectors call), with the
@@ -304,15 +299,16 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
 
     def _reset_rows(self, obs: torch.Tensor, visible: torch.Tensor, state: torch.Tensor,
                     metrics: dict[str, torch.Tensor]) -> TensorDict:
-        """A reset's outputs for k environments, as a tensordict of batch [k]."""
+        """A reset's outputs for k environments (all B, or the reset ones), as a tensordict of batch [k]
+        (built without per-leaf validation, in :meth:`_pack`'s key order)."""
         k, dev = obs.shape[0], self.device
         false = torch.zeros(k, 1, dtype=torch.bool, device=dev)
         agents = {"observation": obs, "visible": visible,
                   "individual_reward": torch.zeros(k, self.n_uavs, 1, device=dev)}
         return TensorDict._new_unsafe({
+            "state": state, "done": false, "terminated": false.clone(), "truncated": false.clone(),
             "agents": TensorDict._new_unsafe(agents, batch_size=torch.Size((k, self.n_uavs)), device=dev),
             "metrics": TensorDict._new_unsafe(metrics, batch_size=torch.Size((k,)), device=dev),
-            "state": state, "done": false, "terminated": false.clone(), "truncated": false.clone(),
         }, batch_size=torch.Size((k,)), device=dev)
 
     def _no_observation(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
