@@ -231,7 +231,7 @@ def config_diff(saved: Any, requested: Any) -> list[str]:
 HASH_NEUTRAL: dict[str, Any] = {"algo.policy_delay": 1, "algo.buffer_steps": 0, "train.init_from": "",
                                  "exploration.agent_fraction": 1.0, "exploration.noise_correlation": 0.0,
                                  "train.shield_other_turns": 1, "algo.critic_own_action": "heads",
-                                 "env.backend": "torch"}
+                                 "env.backend": "torch", "algo.target_entropy_weight": None, "algo.alpha_lr": 0.01}
 
 
 def config_hash(cfg: Any) -> str:

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
@@ -42,7 +44,13 @@ class ComaLoss(EpisodeLoss):
       ``torchrl.objectives.HardUpdate(loss, value_network_update_interval=...)``.
     * ``A_i = Q_i(s, (u_{-i}, u_i)) - sum_u' pi_i(u' | tau_i) Q_i(s, (u_{-i}, u'))`` from
       the online critic (detached), ``loss_actor = -mean_{t,i} A_i log pi_i(u_i | tau_i)
-      - entropy_coef * mean H(pi_i)``.
+      - alpha * mean H(pi_i)``, ``alpha = entropy_coef``.
+    * With ``target_entropy_weight`` w, ``alpha`` is learned (``log_alpha``, starting at
+      ``entropy_coef``), as TorchRL's discrete SAC learns its temperature: ``loss_alpha =
+      log_alpha * (mean H(pi_i) - w log U)`` (detached entropy) raises ``alpha`` while the
+      policy's entropy is below ``w log U`` and lowers it above. Pymarl's COMA has no entropy
+      term; this keeps a categorical policy trained on small on-policy batches from collapsing
+      onto one bin before its critic can tell the bins apart (docs/results.md, COMA's column).
 
     Train it on-policy: each collected batch once, right after it is collected.
 
@@ -54,12 +62,16 @@ class ComaLoss(EpisodeLoss):
     Keyword Args:
         n_agents, n_bins: agents and heading bins ``U``.
         gamma: discount; td_lambda: ``lambda`` of the critic targets (pymarl: 0.8).
-        entropy_coef: weight of the policy entropy bonus (pymarl: none).
+        entropy_coef: weight ``alpha`` of the policy entropy bonus (pymarl: none); with
+            ``target_entropy_weight``, its initial value (then > 0).
+        target_entropy_weight: ``None`` (a fixed ``alpha``) or ``w`` in (0, 1]: learn ``alpha``
+            so that the entropy tracks ``w log U`` (train ``log_alpha`` with its own optimiser;
+            ``loss_alpha`` is its only term).
         use_state, separate_losses: as for :class:`~code_torchrl.losses.CoDeLoss`.
 
     Output keys: ``loss_actor``, ``loss_value`` and detached ``q_taken`` (mean
     ``Q_i(s, u)``), ``baseline`` (mean counterfactual baseline), ``advantage_mean``,
-    ``advantage_std``, ``entropy``, ``td_error``.
+    ``advantage_std``, ``entropy``, ``td_error``, ``alpha``; ``loss_alpha`` with a target entropy.
     """
 
     @dataclass
@@ -80,7 +92,7 @@ class ComaLoss(EpisodeLoss):
     tensor_keys: _AcceptedKeys
 
     out_keys = ["loss_actor", "loss_value", "q_taken", "baseline", "advantage_mean", "advantage_std", "entropy",
-                "td_error"]
+                "td_error", "alpha"]
 
     def __init__(
         self,
@@ -92,6 +104,7 @@ class ComaLoss(EpisodeLoss):
         gamma: float = 0.99,
         td_lambda: float = 0.8,
         entropy_coef: float = 0.0,
+        target_entropy_weight: float | None = None,
         use_state: bool = True,
         separate_losses: bool = False,
     ):
@@ -102,11 +115,30 @@ class ComaLoss(EpisodeLoss):
             raise ValueError(f"td_lambda={td_lambda!r} is invalid; allowed: a float in [0, 1]")
         if entropy_coef < 0.0:
             raise ValueError(f"entropy_coef={entropy_coef!r} is invalid; allowed: a float >= 0")
+        if target_entropy_weight is not None:
+            if not 0.0 < target_entropy_weight <= 1.0:
+                raise ValueError(f"target_entropy_weight={target_entropy_weight!r} is invalid; allowed: None or a float in (0, 1]")
+            if entropy_coef <= 0.0:
+                raise ValueError(f"entropy_coef={entropy_coef!r} is invalid with a target entropy; allowed: a float > 0 "
+                                 "(the initial alpha)")
         super().__init__()
         self.n_agents, self.n_bins = n_agents, n_bins
         self.gamma, self.td_lambda, self.entropy_coef = float(gamma), float(td_lambda), float(entropy_coef)
         self.uses_state = bool(use_state)
         self._init_actor_critic(actor, critic, separate_losses)
+        self.target_entropy_weight = target_entropy_weight
+        if target_entropy_weight is None:
+            self.log_alpha = None
+        else:
+            self.target_entropy = float(target_entropy_weight) * math.log(n_bins)
+            self.log_alpha = nn.Parameter(torch.tensor(math.log(entropy_coef)))
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        """The entropy bonus's weight now (detached)."""
+        if self.log_alpha is None:
+            return torch.tensor(self.entropy_coef)
+        return self.log_alpha.detach().exp()
 
     #: TD(lambda) targets and the on-policy update need whole episodes
     accepts_transitions = False
@@ -170,8 +202,12 @@ class ComaLoss(EpisodeLoss):
         log_pi = pv.gather(-1, idx.unsqueeze(-1)).squeeze(-1).clamp_min(1e-10).log()
         entropy = -(pv * pv.clamp_min(1e-10).log()).sum(-1)
         loss_actor = -(adv * log_pi).mean()
-        if self.entropy_coef:
-            loss_actor = loss_actor - self.entropy_coef * entropy.mean()
+        alpha = self.alpha.to(entropy.device)
+        if self.log_alpha is not None or self.entropy_coef:
+            loss_actor = loss_actor - alpha * entropy.mean()
+        losses = {"loss_actor": loss_actor, "loss_value": loss_value}
+        if self.log_alpha is not None:
+            losses["loss_alpha"] = self.log_alpha * (entropy.detach().mean() - self.target_entropy)
         with torch.no_grad():
             out = {
                 "q_taken": q_taken.mean(),
@@ -180,5 +216,6 @@ class ComaLoss(EpisodeLoss):
                 "advantage_std": adv.std(unbiased=False),
                 "entropy": entropy.mean(),
                 "td_error": (q_taken - y).abs().mean(),
+                "alpha": alpha,
             }
-        return TensorDict({"loss_actor": loss_actor, "loss_value": loss_value, **out}, batch_size=[])
+        return TensorDict({**losses, **out}, batch_size=[])

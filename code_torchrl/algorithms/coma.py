@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, Optional
 
 from torchrl.objectives import HardUpdate
 
@@ -34,6 +34,10 @@ class ComaConfig(AlgoConfig):
     # at one update per episode (pymarl: 200 critic steps, also about 5 batches)
     target_update_every: int = 40
     entropy_coef: float = 0.0
+    # learn the entropy weight (starting at entropy_coef) so that the policy's entropy tracks this share
+    # of the uniform policy's, log(n_bins); None: entropy_coef stays fixed
+    target_entropy_weight: Optional[float] = None
+    alpha_lr: float = 0.01  # Adam's learning rate for log(alpha); one step per actor step
     # actor steps per collected batch: more would reuse its on-policy samples unweighted
     actor_updates: int = 1
     # how the critic takes the agent's own bin (models.ComaCritic): "heads" = one output per bin
@@ -48,6 +52,11 @@ class ComaConfig(AlgoConfig):
         check(self.n_bins >= 2, "algo.n_bins", self.n_bins, ">= 2")
         check(0.0 <= self.td_lambda <= 1.0, "algo.td_lambda", self.td_lambda, "[0, 1]")
         check(self.target_update_every >= 1, "algo.target_update_every", self.target_update_every, ">= 1")
+        check(self.target_entropy_weight is None or 0.0 < self.target_entropy_weight <= 1.0,
+              "algo.target_entropy_weight", self.target_entropy_weight, "null or a float in (0, 1]")
+        check(self.target_entropy_weight is None or self.entropy_coef > 0.0, "algo.entropy_coef", self.entropy_coef,
+              "a float > 0 with algo.target_entropy_weight set (the initial entropy weight)")
+        check(self.alpha_lr > 0.0, "algo.alpha_lr", self.alpha_lr, "> 0")
         check(self.actor_updates >= 1, "algo.actor_updates", self.actor_updates, "an int >= 1")
         check(self.critic_own_action in COMA_OWN_ACTIONS, "algo.critic_own_action", self.critic_own_action,
               " | ".join(COMA_OWN_ACTIONS))
@@ -63,9 +72,11 @@ class ComaConfig(AlgoConfig):
         critic = ComaCritic(task.n_agents, task.obs_dim, task.state_dim, self.n_bins, hidden_size=self.critic_hidden,
                             features=self.critic_input(task), own_action=self.critic_own_action)
         loss = ComaLoss(actor, critic, n_agents=task.n_agents, n_bins=self.n_bins, gamma=self.gamma,
-                        td_lambda=self.td_lambda, entropy_coef=self.entropy_coef)
+                        td_lambda=self.td_lambda, entropy_coef=self.entropy_coef,
+                        target_entropy_weight=self.target_entropy_weight)
         # TorchRL's HardUpdate copies on every (interval + 1)-th step
         updater = HardUpdate(loss, value_network_update_interval=self.target_update_every - 1)
         return Learner.assemble(actor, explore, loss, {"actor": self.actor_lr, "critic": self.critic_lr},
                                 self.grad_clip, updater, on_policy=True,
-                                updates_per_episode=self.updates_per_episode, actor_updates=self.actor_updates)
+                                updates_per_episode=self.updates_per_episode, actor_updates=self.actor_updates,
+                                extra_groups=None if loss.log_alpha is None else {"alpha": ([loss.log_alpha], self.alpha_lr)})

@@ -15,15 +15,16 @@ from code_torchrl.models import AnnealedEpsilon, GaussianSampler, GRUActor, make
 
 __all__ = ["LOSS_TERMS", "Learner"]
 
-#: the loss term each parameter group descends when it steps alone (every loss here names them so)
-LOSS_TERMS = {"actor": "loss_actor", "critic": "loss_value"}
+#: the loss term each parameter group descends when it steps alone (every loss here names them so);
+#: "alpha": a learned entropy weight (COMA's with a target entropy)
+LOSS_TERMS = {"actor": "loss_actor", "critic": "loss_value", "alpha": "loss_alpha"}
 
 
 @dataclass
 class Learner:
     """``policy`` acts in the collector (with exploration), ``eval_policy`` deterministically;
     ``loss`` maps an episode batch to ``loss_*`` terms; one Adam per parameter group
-    (``actor``, ``critic``), clipped by global norm. On-policy learners (COMA, and MAPPO/IPPO's
+    (``actor``, ``critic``, and any extra group such as a learned entropy weight), clipped by global norm. On-policy learners (COMA, and MAPPO/IPPO's
     :class:`~code_torchrl.algorithms.ppo.PPOLearner`) are updated on each collected batch
     instead of on replayed episodes (:meth:`update_on_policy`)."""
 
@@ -55,17 +56,25 @@ class Learner:
         actor_updates: int = 1,
         policy_delay: int = 1,
         actor_extra: Sequence[torch.nn.Parameter] = (),
+        extra_groups: dict[str, tuple[Sequence[torch.nn.Parameter], float]] | None = None,
         **fields: Any,
     ) -> Learner:
         """The learner around ``loss``: ``lrs`` gives the learning rate of ``actor`` and ``critic``.
 
         ``actor_extra``: parameters outside the actor that its group also trains (PPO's log-std);
-        ``fields``: a subclass's own fields.
+        ``extra_groups``: more groups, name -> (parameters, learning rate), each stepping with the
+        actor on its own term of :data:`LOSS_TERMS`; ``fields``: a subclass's own fields.
         """
         parameters = {
             "actor": [*loss.actor_network_params.values(True, True), *actor_extra],
             "critic": list(loss.value_network_params.values(True, True)),
         }
+        lrs = dict(lrs)
+        for name, (params, lr) in (extra_groups or {}).items():
+            if name not in LOSS_TERMS or name in parameters:
+                raise ValueError(f"extra group {name!r} is invalid; allowed: "
+                                 f"{' | '.join(k for k in LOSS_TERMS if k not in parameters)}")
+            parameters[name], lrs[name] = list(params), float(lr)
         return cls(
             actor=actor,
             policy=make_policy(actor, exploration),
