@@ -44,13 +44,16 @@ class ComaLoss(EpisodeLoss):
       ``torchrl.objectives.HardUpdate(loss, value_network_update_interval=...)``.
     * ``A_i = Q_i(s, (u_{-i}, u_i)) - sum_u' pi_i(u' | tau_i) Q_i(s, (u_{-i}, u'))`` from
       the online critic (detached), ``loss_actor = -mean_{t,i} A_i log pi_i(u_i | tau_i)
-      - alpha * mean H(pi_i)``, ``alpha = entropy_coef``.
-    * With ``target_entropy_weight`` w, ``alpha`` is learned (``log_alpha``, starting at
-      ``entropy_coef``), as TorchRL's discrete SAC learns its temperature: ``loss_alpha =
-      log_alpha * (mean H(pi_i) - w log U)`` (detached entropy) raises ``alpha`` while the
-      policy's entropy is below ``w log U`` and lowers it above. Pymarl's COMA has no entropy
-      term; this keeps a categorical policy trained on small on-policy batches from collapsing
-      onto one bin before its critic can tell the bins apart (docs/results.md, COMA's column).
+      - alpha * mean H(softmax(logits_i))``, ``alpha = entropy_coef``: the bonus is on the actor's
+      own policy, not the eps-mixed one (whose entropy is near uniform while eps is large).
+    * With ``target_entropy_weight`` w, ``alpha`` is learned (``log_alpha``), as TorchRL's discrete
+      SAC learns its temperature: ``loss_alpha = log_alpha * (mean H - w log U)`` (detached
+      entropy) raises ``alpha`` while the policy's entropy is below ``w log U`` and lowers it
+      above, never below ``entropy_coef`` (``log_alpha`` is projected onto ``>= log entropy_coef``
+      before each use: while the young policy is above the target, an unbounded ``alpha`` would
+      fall for as many steps as it then needs to climb back once the policy collapses). Pymarl's
+      COMA has no entropy term; this keeps a categorical policy trained on small on-policy batches
+      from collapsing onto one bin before its critic can tell the bins apart (docs/results.md).
 
     Train it on-policy: each collected batch once, right after it is collected.
 
@@ -63,7 +66,7 @@ class ComaLoss(EpisodeLoss):
         n_agents, n_bins: agents and heading bins ``U``.
         gamma: discount; td_lambda: ``lambda`` of the critic targets (pymarl: 0.8).
         entropy_coef: weight ``alpha`` of the policy entropy bonus (pymarl: none); with
-            ``target_entropy_weight``, its initial value (then > 0).
+            ``target_entropy_weight``, its initial and smallest value (then > 0).
         target_entropy_weight: ``None`` (a fixed ``alpha``) or ``w`` in (0, 1]: learn ``alpha``
             so that the entropy tracks ``w log U`` (train ``log_alpha`` with its own optimiser;
             ``loss_alpha`` is its only term).
@@ -71,7 +74,8 @@ class ComaLoss(EpisodeLoss):
 
     Output keys: ``loss_actor``, ``loss_value`` and detached ``q_taken`` (mean
     ``Q_i(s, u)``), ``baseline`` (mean counterfactual baseline), ``advantage_mean``,
-    ``advantage_std``, ``entropy``, ``td_error``, ``alpha``; ``loss_alpha`` with a target entropy.
+    ``advantage_std``, ``entropy`` (of the eps-mixed policy that acted), ``policy_entropy`` (of the
+    actor's own softmax), ``td_error``, ``alpha``; ``loss_alpha`` with a target entropy.
     """
 
     @dataclass
@@ -92,7 +96,7 @@ class ComaLoss(EpisodeLoss):
     tensor_keys: _AcceptedKeys
 
     out_keys = ["loss_actor", "loss_value", "q_taken", "baseline", "advantage_mean", "advantage_std", "entropy",
-                "td_error", "alpha"]
+                "td_error", "policy_entropy", "alpha"]
 
     def __init__(
         self,
@@ -138,7 +142,7 @@ class ComaLoss(EpisodeLoss):
         """The entropy bonus's weight now (detached)."""
         if self.log_alpha is None:
             return torch.tensor(self.entropy_coef)
-        return self.log_alpha.detach().exp()
+        return self.log_alpha.detach().exp().clamp_min(self.entropy_coef)
 
     #: TD(lambda) targets and the on-policy update need whole episodes
     accepts_transitions = False
@@ -201,13 +205,18 @@ class ComaLoss(EpisodeLoss):
         adv = q_taken.detach() - baseline
         log_pi = pv.gather(-1, idx.unsqueeze(-1)).squeeze(-1).clamp_min(1e-10).log()
         entropy = -(pv * pv.clamp_min(1e-10).log()).sum(-1)
+        own = torch.log_softmax(batch.valid(logits[:, :-1]), -1)  # the actor's own policy, without eps
+        policy_entropy = -(own.exp() * own).sum(-1)
         loss_actor = -(adv * log_pi).mean()
+        if self.log_alpha is not None:
+            with torch.no_grad():  # projected: alpha never below entropy_coef
+                self.log_alpha.clamp_(min=math.log(self.entropy_coef))
         alpha = self.alpha.to(entropy.device)
         if self.log_alpha is not None or self.entropy_coef:
-            loss_actor = loss_actor - alpha * entropy.mean()
+            loss_actor = loss_actor - alpha * policy_entropy.mean()
         losses = {"loss_actor": loss_actor, "loss_value": loss_value}
         if self.log_alpha is not None:
-            losses["loss_alpha"] = self.log_alpha * (entropy.detach().mean() - self.target_entropy)
+            losses["loss_alpha"] = self.log_alpha * (policy_entropy.detach().mean() - self.target_entropy)
         with torch.no_grad():
             out = {
                 "q_taken": q_taken.mean(),
@@ -216,6 +225,7 @@ class ComaLoss(EpisodeLoss):
                 "advantage_std": adv.std(unbiased=False),
                 "entropy": entropy.mean(),
                 "td_error": (q_taken - y).abs().mean(),
+                "policy_entropy": policy_entropy.mean(),
                 "alpha": alpha,
             }
         return TensorDict({**losses, **out}, batch_size=[])

@@ -24,16 +24,38 @@ def test_without_a_target_the_weight_is_fixed_and_nothing_more_is_trained():
 
 @pytest.mark.parametrize("weight, sign", [(1.0, 1.0), (0.01, -1.0)])
 def test_the_weight_rises_below_the_target_entropy_and_falls_above_it(weight, sign):
-    """An entropy is at most log U: a target of log U is above it, so
-    descending ``loss_alpha`` raises alpha; an untrained policy is near uniform, above a target near 0, so alpha falls."""
+    """An entropy is at most log U: a target of log U is above it, so descending ``loss_alpha``
+    raises alpha; an untrained policy is near uniform, above a target near 0, so alpha's gradient
+    points down (the projection then holds it at its start)."""
     loss, *_ = make("coma", entropy_coef=0.1, target_entropy_weight=weight)
     out = loss(coma_batch())
-    entropy = float(out["entropy"])
+    entropy = float(out["policy_entropy"])
     assert float(out["loss_alpha"].detach()) == pytest.approx(math.log(0.1) * (entropy - weight * math.log(U)), abs=1e-5)
     out["loss_alpha"].backward()
     step = -float(loss.log_alpha.grad)  # the direction gradient descent moves log(alpha)
     assert math.copysign(1.0, step) == sign
     assert float(out["alpha"]) == pytest.approx(0.1)
+
+
+def test_the_bonus_is_on_the_actors_own_policy_not_the_eps_mixed_one():
+    """Mixing with the uniform policy raises the entropy (it is concave): with eps = 0.2 in the
+    batch the policy's own entropy is below the mixed one's, and the bonus follows the former."""
+    loss, *_ = make("coma", entropy_coef=0.5)
+    bare, *_ = make("coma")
+    torch.manual_seed(0)
+    out = loss(coma_batch())
+    torch.manual_seed(0)
+    ref = bare(coma_batch())
+    assert float(out["policy_entropy"]) < float(out["entropy"])
+    torch.testing.assert_close(out["loss_actor"], ref["loss_actor"] - 0.5 * out["policy_entropy"])
+
+
+def test_alpha_never_falls_below_its_start():
+    loss, *_ = make("coma", entropy_coef=0.1, target_entropy_weight=0.5)
+    with torch.no_grad():
+        loss.log_alpha.fill_(math.log(1e-4))  # e.g. after steps down that the projection undoes
+    out = loss(coma_batch())
+    assert float(out["alpha"]) == pytest.approx(0.1) and float(loss.log_alpha) == pytest.approx(math.log(0.1))
 
 
 def test_the_actor_loss_carries_the_entropy_bonus_at_the_current_weight():
@@ -76,8 +98,7 @@ def test_alpha_steps_with_the_actor_on_its_own_optimiser_and_resumes(tmp_path):
     opt = trainer.learner.optimizers["alpha"]
     assert opt.param_groups[0]["lr"] == 0.02
     assert {int(s["step"]) for s in opt.state.values()} == {first["gradient_steps"]["actor"]}
-    # a near-uniform policy is above 0.5 log U: alpha has fallen from its start
-    assert float(trainer.learner.loss.log_alpha.exp()) < 0.05
+    assert float(trainer.learner.loss.alpha) >= 0.05  # never below its start
     resumed = Trainer(make_cfg(tmp_path, *overrides, "train.resume=true"))
     second = resumed.run()
     steps = {int(s["step"]) for s in resumed.learner.optimizers["alpha"].state.values()}

@@ -34,8 +34,8 @@ class ComaConfig(AlgoConfig):
     # at one update per episode (pymarl: 200 critic steps, also about 5 batches)
     target_update_every: int = 40
     entropy_coef: float = 0.0
-    # learn the entropy weight (starting at entropy_coef) so that the policy's entropy tracks this share
-    # of the uniform policy's, log(n_bins); None: entropy_coef stays fixed
+    # learn the entropy weight (from entropy_coef up, never below it) so that the actor's own policy's
+    # entropy tracks this share of the uniform policy's, log(n_bins); None: entropy_coef stays fixed
     target_entropy_weight: Optional[float] = None
     alpha_lr: float = 0.01  # Adam's learning rate for log(alpha); one step per actor step
     # actor steps per collected batch: more would reuse its on-policy samples unweighted
