@@ -106,6 +106,9 @@ class TrainConfig:
     # a code-train checkpoint whose networks (actor, critics, targets, as its run ended) start this
     # run, with fresh optimisers and an empty replay buffer: a curriculum stage, a fine-tuning
     init_from: str = ""
+    # code-train only: glibc malloc keeps freed memory instead of unmapping large blocks
+    # (code_torchrl.runtime): the same numbers, faster large-swarm updates, a higher peak memory
+    retain_freed_memory: bool = False
 
 
 @dataclass
@@ -181,7 +184,7 @@ def saved_config(saved: dict[str, Any]) -> Any:
 # configuration hash that names multirun folders.
 BUDGET_KEYS = (
     "train.episodes", "train.time_budget_s", "train.stop_at_success", "train.resume", "train.overwrite", "train.progress",
-    "train.keep_buffer", "train.checkpoint_every", "run_dir",
+    "train.keep_buffer", "train.checkpoint_every", "train.retain_freed_memory", "run_dir",
 )
 
 

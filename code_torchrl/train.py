@@ -46,6 +46,7 @@ from code_torchrl.environment import make_env
 from code_torchrl.evaluation import evaluate, summarise
 from code_torchrl.models import CategoricalGRUActor, OneStepShield
 from code_torchrl.runfolder import CHECKPOINT, LEGACY_BUFFER, SUMMARY, RunFolder, buffer_name, remove_if_empty
+from code_torchrl.runtime import retain_freed_memory
 from code_torchrl.trained_actor import load_networks
 
 EPISODE_SCALARS = ("episode_reward", "success", "collision", "min_dist_u2o", "min_dist_u2u", "energy", "steps")
@@ -472,6 +473,8 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 def app(cfg: DictConfig) -> dict[str, Any]:
     """The Hydra application: validate, build, train, report."""
     logging.getLogger("torchrl").setLevel(logging.WARNING)
+    if cfg.train.retain_freed_memory:
+        retain_freed_memory()
     try:
         trainer = prepare(cfg)
     except (ConfigError, ValueError, FileNotFoundError, RuntimeError, OSError) as err:

@@ -1,0 +1,81 @@
+"""Time and page faults of one gradient update, with glibc's default malloc and with
+``train.retain_freed_memory`` (``code_torchrl.runtime.retain_freed_memory``).
+
+Each (scenario, setting) runs in a fresh process (the setting is process-wide and cannot be
+undone): it trains ``--episodes`` episodes of the large-swarm recipe (``+experiment=curriculum_5u3o``
+from scratch on the scenario: set actor, set critic, the shield) to fill the replay buffer, then
+times ``--updates`` gradient updates on one fixed replayed batch, after one untimed update.
+Prints a markdown table: wall and CPU seconds per update, minor page faults per update, the
+process's peak memory.
+
+    python bench/update_memory.py --scenarios 3u2o 5u3o 8u4o
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+CHILD = r"""
+import json, resource, sys, time
+import torch
+from hydra import compose, initialize_config_module
+from code_torchrl.runtime import retain_freed_memory
+from code_torchrl.train import Trainer
+
+env, retain, episodes, updates, run_dir = sys.argv[1], sys.argv[2] == "1", int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+applied = retain_freed_memory() if retain else False
+with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
+    cfg = compose("config", overrides=[
+        "+experiment=curriculum_5u3o", f"env={env}", "train.init_from=", f"train.episodes={episodes}",
+        f"train.warmup_episodes={episodes}", "train.eval_every=100000", "train.checkpoint_every=100000",
+        "train.progress=false", "logger=csv", f"run_dir={run_dir}"])
+trainer = Trainer(cfg)
+trainer.run()
+learner, batch = trainer.learner, trainer.buffer.sample()
+learner.update(batch)
+r0, t0, c0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter(), time.process_time()
+for _ in range(updates):
+    learner.update(batch)
+r1 = resource.getrusage(resource.RUSAGE_SELF)
+print(json.dumps({"applied": applied, "wall_s": (time.perf_counter() - t0) / updates,
+                  "cpu_s": (time.process_time() - c0) / updates, "faults": (r1.ru_minflt - r0.ru_minflt) / updates,
+                  "peak_mb": r1.ru_maxrss / 1024, "valid_steps": int(batch["collector", "mask"].sum())}))
+"""
+
+
+def measure(env: str, retain: bool, episodes: int, updates: int) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = subprocess.run([sys.executable, "-c", CHILD, env, str(int(retain)), str(episodes), str(updates), tmp],
+                             capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, check=False)
+    if out.returncode != 0:
+        sys.exit(f"update_memory: the measurement of {env} failed: {out.stderr.strip().splitlines()[-1]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenarios", nargs="+", default=["3u2o", "5u3o", "8u4o"])
+    parser.add_argument("--episodes", type=int, default=64, help="episodes collected before the timed updates")
+    parser.add_argument("--updates", type=int, default=4, help="timed updates per measurement")
+    args = parser.parse_args()
+    if args.episodes < 32 or args.updates < 1:
+        sys.exit(f"update_memory: --episodes {args.episodes} / --updates {args.updates} are invalid; "
+                 "allowed: --episodes >= 32 (one replayed batch), --updates >= 1")
+    print("| scenario | malloc | s per update (wall / CPU) | page faults per update | peak memory (MB) | valid steps in the batch |")
+    print("|---|---|---|---|---|---|")
+    for env in args.scenarios:
+        for retain in (False, True):
+            r = measure(env, retain, args.episodes, args.updates)
+            label = "retain freed memory" if retain else "glibc default"
+            if retain and not r["applied"]:
+                label += " (not applied: no glibc)"
+            print(f"| {env.upper()} | {label} | {r['wall_s']:.2f} / {r['cpu_s']:.2f} | {r['faults']:,.0f} | "
+                  f"{r['peak_mb']:,.0f} | {r['valid_steps']} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
