@@ -9,9 +9,8 @@ chooses one of ``n_bins`` bins whose centres are ``linspace(-1, 1, n_bins)`` (ti
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -130,7 +129,6 @@ class ComaLoss(EpisodeLoss):
         self.gamma, self.td_lambda, self.entropy_coef = float(gamma), float(td_lambda), float(entropy_coef)
         self.uses_state = bool(use_state)
         self._init_actor_critic(actor, critic, separate_losses)
-        self.target_entropy_weight = target_entropy_weight
         if target_entropy_weight is None:
             self.log_alpha = None
         else:

@@ -9,6 +9,7 @@ import sys
 import pytest
 
 from test_algorithms import SMALL
+from test_train import all_scalars
 
 
 def test_the_setting_applies_in_a_fresh_process_on_linux():
@@ -20,14 +21,6 @@ def test_the_setting_applies_in_a_fresh_process_on_linux():
     assert out.stdout.strip() == expected
 
 
-def _scalars(folder):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-    acc = EventAccumulator(str(folder), size_guidance={"scalars": 0})
-    acc.Reload()
-    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]
-            if not tag.startswith("time/") and "wall" not in tag}
-
-
 def test_a_run_gives_the_same_numbers_with_and_without_it(tmp_path):
     runs = {}
     for value in ("false", "true"):
@@ -35,5 +28,5 @@ def test_a_run_gives_the_same_numbers_with_and_without_it(tmp_path):
         subprocess.run([sys.executable, "-m", "code_torchrl.train", *SMALL, "+preset=3u2o", "algo.actor_encoder=set",
                         "algo.critic_encoder=set", "algo.batch_episodes=4", f"train.retain_freed_memory={value}",
                         f"run_dir={run_dir}"], capture_output=True, text=True, check=True, cwd=tmp_path)
-        runs[value] = (_scalars(run_dir / "tensorboard"), json.loads((run_dir / "summary.json").read_text())["eval"])
+        runs[value] = (all_scalars(run_dir), json.loads((run_dir / "summary.json").read_text())["eval"])
     assert runs["true"] == runs["false"] and len(runs["true"][0]) > 20

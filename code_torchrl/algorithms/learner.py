@@ -24,7 +24,8 @@ LOSS_TERMS = {"actor": "loss_actor", "critic": "loss_value", "alpha": "loss_alph
 class Learner:
     """``policy`` acts in the collector (with exploration), ``eval_policy`` deterministically;
     ``loss`` maps an episode batch to ``loss_*`` terms; one Adam per parameter group
-    (``actor``, ``critic``, and any extra group such as a learned entropy weight), clipped by global norm. On-policy learners (COMA, and MAPPO/IPPO's
+    (``actor``, ``critic``, and any extra group such as a learned entropy weight), clipped by
+    global norm. On-policy learners (COMA, and MAPPO/IPPO's
     :class:`~code_torchrl.algorithms.ppo.PPOLearner`) are updated on each collected batch
     instead of on replayed episodes (:meth:`update_on_policy`)."""
 
