@@ -382,10 +382,17 @@ def _reached(summaries: list[dict], level: str) -> str:
     return f"{_fmt(times)} ({len(times)}/{len(summaries)})" if times else f"— (0/{len(summaries)})"
 
 
+def _recorded(summaries: list[dict], key: str) -> str:
+    """Mean ± std of a summary field over the runs that recorded it (k/n when some did not: runs
+    finished before the field existed, or resumed from such a checkpoint)."""
+    values = [s[key] for s in summaries if s.get(key) is not None]
+    return _fmt(values) + (f" ({len(values)}/{len(summaries)})" if values and len(values) < len(summaries) else "")
+
+
 def evaluation(finished: list[Run], out: Path) -> str:
     """``evaluation.md`` of the runs with a final test evaluation."""
     lines = ["| scenario | algo | seeds | success rate | collision rate | eval reward | last actor: success | wall time (s) "
-             "| reached 90 % (s) | reached 95 % (s) |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| CPU time (s) | peak memory (MB) | reached 90 % (s) | reached 95 % (s) |", "|" + "---|" * 12]
     for group in sorted({r.group for r in finished}):
         for algo in _algos(finished):
             summaries = [r.summary for r in finished if r.group == group and r.algo == algo]
@@ -395,7 +402,8 @@ def evaluation(finished: list[Run], out: Path) -> str:
                     f"| {_setting(group)} | {algo} | {len(chosen)} | {_fmt_stats([c['success_rate'] for c in chosen])} | "
                     f"{_fmt([c['collision_rate'] for c in chosen])} | {_fmt([c['episode_reward'] for c in chosen])} | "
                     f"{_fmt([s.get('eval_last', s['eval'])['success_rate'] for s in summaries])} | "
-                    f"{_fmt([s['wall_time_s'] for s in summaries])} | {_reached(summaries, '0.90')} | {_reached(summaries, '0.95')} |"
+                    f"{_fmt([s['wall_time_s'] for s in summaries])} | {_recorded(summaries, 'cpu_time_s')} | "
+                    f"{_recorded(summaries, 'peak_memory_mb')} | {_reached(summaries, '0.90')} | {_reached(summaries, '0.95')} |"
                 )
     text = "\n".join(lines) + "\n"
     (out / "evaluation.md").write_text(text)

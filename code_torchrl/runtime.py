@@ -1,4 +1,5 @@
-"""Process-wide settings of the C library's memory allocator for training.
+"""Process-wide settings of the C library's memory allocator for training, and the process's
+peak memory (what a run reports in its summary).
 
 An update of a large swarm allocates and frees tensors of tens of megabytes many times
 (a set encoder over a padded ``[32, 101, 8, 11, 32]`` batch is 36 MB per intermediate).
@@ -16,9 +17,10 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import resource
 import sys
 
-__all__ = ["retain_freed_memory"]
+__all__ = ["peak_memory_mb", "retain_freed_memory"]
 
 # glibc's <malloc.h>
 _M_TRIM_THRESHOLD = -1
@@ -41,3 +43,10 @@ def retain_freed_memory() -> bool:
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, _NEVER))
+
+
+def peak_memory_mb() -> float:
+    """The largest resident memory this process has held so far, in MiB (the kernel's high-water
+    mark, ``getrusage``'s ``ru_maxrss``: KiB on Linux, bytes on macOS)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024

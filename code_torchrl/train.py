@@ -46,7 +46,7 @@ from code_torchrl.environment import make_env
 from code_torchrl.evaluation import evaluate, summarise
 from code_torchrl.models import CategoricalGRUActor, OneStepShield
 from code_torchrl.runfolder import CHECKPOINT, LEGACY_BUFFER, SUMMARY, RunFolder, buffer_name, remove_if_empty
-from code_torchrl.runtime import retain_freed_memory
+from code_torchrl.runtime import peak_memory_mb, retain_freed_memory
 from code_torchrl.trained_actor import load_networks
 
 EPISODE_SCALARS = ("episode_reward", "success", "collision", "min_dist_u2o", "min_dist_u2u", "energy", "steps")
@@ -163,6 +163,8 @@ class Trainer:
         self.gradient_steps = {"actor": 0, "critic": 0}  # optimiser steps of each parameter group
         self.update_credit = 0.0
         self.elapsed_before = 0.0
+        self.cpu_before: float | None = 0.0  # None: resumed from a checkpoint that did not count it
+        self.peak_memory_before_mb = 0.0
         self.frames = 0  # environment steps of the episodes trained on (counters/total_frames)
         self.timers = dict.fromkeys(TIMERS, 0.0)
         self.recent = {key: deque(maxlen=100) for key in EPISODE_SCALARS}
@@ -198,7 +200,8 @@ class Trainer:
             "learner": self.learner.state_dict(),
             "buffer_file": buffer_file,
             "counters": {"episodes": self.episodes, "updates": self.updates, "update_credit": self.update_credit,
-                         "elapsed": self.elapsed(), "frames": self.frames, "timers": dict(self.timers),
+                         "elapsed": self.elapsed(), "cpu": self.cpu_time(), "peak_memory_mb": self.peak_memory_mb(),
+                         "frames": self.frames, "timers": dict(self.timers),
                          "gradient_steps": dict(self.gradient_steps)},
             "recent": {key: list(values) for key, values in self.recent.items()},
             "first_success": dict(self.first_success),
@@ -215,6 +218,9 @@ class Trainer:
         counters = state["counters"]
         self.episodes, self.updates = int(counters["episodes"]), int(counters["updates"])
         self.update_credit, self.elapsed_before = float(counters["update_credit"]), float(counters["elapsed"])
+        cpu = counters.get("cpu")  # absent from checkpoints written before it was counted
+        self.cpu_before = None if cpu is None else float(cpu)
+        self.peak_memory_before_mb = float(counters.get("peak_memory_mb", 0.0))
         self.frames = int(counters.get("frames", 0))  # checkpoints before format 2 have no frame count or timers
         self.timers.update(counters.get("timers", {}))
         # before the count existed every update stepped both groups
@@ -243,6 +249,18 @@ class Trainer:
     # ------------------------------------------------------------------ loop
     def elapsed(self) -> float:
         return self.elapsed_before + time.perf_counter() - self.start
+
+    def cpu_time(self) -> float | None:
+        """CPU seconds of this run's processes so far (the training process; collector workers not
+        included): unlike the wall time, it does not grow when other jobs share the cores."""
+        if self.cpu_before is None:
+            return None
+        return self.cpu_before + time.process_time() - self.cpu_start
+
+    def peak_memory_mb(self) -> float:
+        """The largest resident memory any of this run's training processes reached (resumed runs: over
+        every process that trained it)."""
+        return max(self.peak_memory_before_mb, peak_memory_mb())
 
     @contextlib.contextmanager
     def _timed(self, timer: str):
@@ -324,7 +342,7 @@ class Trainer:
 
     def run(self) -> dict[str, Any]:
         cfg = self.cfg
-        self.start = time.perf_counter()
+        self.start, self.cpu_start = time.perf_counter(), time.process_time()
         collector = make_collector(cfg, self.env, self.learner)
         bar = tqdm(total=cfg.train.episodes, initial=self.episodes, disable=not cfg.train.progress, unit="ep", dynamic_ncols=True)
         next_eval = (self.episodes // cfg.train.eval_every + 1) * cfg.train.eval_every
@@ -398,7 +416,7 @@ class Trainer:
         summary = {
             "algo": self.cfg.algo.name, "env": self.cfg.env.name, "reward": self.cfg.reward, "seed": self.cfg.seed,
             "episodes": self.episodes, "updates": self.updates, "gradient_steps": dict(self.gradient_steps),
-            "wall_time_s": self.elapsed(),
+            "wall_time_s": self.elapsed(), "cpu_time_s": self.cpu_time(), "peak_memory_mb": self.peak_memory_mb(),
             "train_last100_reward_mean": _mean(rewards), "train_last100_reward_std": _std(rewards),
             "train_last100_success": _mean(self.recent["success"]),
             "eval": test["best"], "eval_last": test["last"], "eval_best_episode": test["best_episode"],

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import pytest
 
@@ -32,6 +33,21 @@ def test_report_writes_table_curves_and_evaluation(sweep, tmp_path):
         assert (tmp_path / name).is_file(), name
     rows = list(csv.DictReader(open(tmp_path / "table1.csv")))
     assert rows[0]["algo"].startswith("code[") and int(rows[0]["seeds"]) == 3
+
+
+def test_evaluation_gives_cpu_time_and_peak_memory_and_counts_runs_without_them(sweep, tmp_path):
+    path = sweep / "2u1o-ave/code/seed1/summary.json"
+    summary = json.loads(path.read_text())
+    try:
+        path.write_text(json.dumps({**summary, "cpu_time_s": None}))  # resumed from a checkpoint without the count
+        report(sweep, tmp_path, last=100, window=4)
+    finally:
+        path.write_text(json.dumps(summary))
+    header, rule, row = (tmp_path / "evaluation.md").read_text().splitlines()[:3]
+    cells = dict(zip(header.strip("|").split(" | "), row.strip("|").split(" | ")))
+    assert rule.count("---") == len(cells) == 12
+    assert cells["CPU time (s)"].endswith("(1/2)") and float(cells["CPU time (s)"].split()[0]) > 0
+    assert float(cells["peak memory (MB)"].split()[0]) > 50 and "(" not in cells["peak memory (MB)"]
 
 
 def test_paper_comparison_ranks_both_tables(sweep, tmp_path):

@@ -62,6 +62,18 @@ def test_resume_continues_counters_and_optimiser(tmp_path):
     assert float(steps_after) == float(steps_before) + (second["updates"] - first["updates"])
     episodes = [step for step, _ in tb_scalars(tmp_path, "train/episode_reward")]
     assert episodes == sorted(set(episodes)) and episodes[-1] == second["episodes"] - 1
+    # CPU time and peak memory are counted over both processes' work (here one process trained twice)
+    assert 0 < first["cpu_time_s"] < after["counters"]["cpu"] <= second["cpu_time_s"]
+    assert second["peak_memory_mb"] >= first["peak_memory_mb"] > 50
+
+
+def test_a_run_resumed_from_a_checkpoint_without_a_cpu_count_reports_none(tmp_path):
+    train(make_cfg(tmp_path, "train.episodes=24"))
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    del state["counters"]["cpu"], state["counters"]["peak_memory_mb"]  # as written before they were counted
+    save_checkpoint(tmp_path / "checkpoint.pt", state)
+    second = train(make_cfg(tmp_path, "train.episodes=48", "train.resume=true"))
+    assert second["cpu_time_s"] is None and second["peak_memory_mb"] > 50
 
 
 def test_finished_run_drops_its_buffer_only_when_asked(tmp_path, caplog):
