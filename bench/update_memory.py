@@ -23,7 +23,7 @@ CHILD = r"""
 import json, resource, sys, time
 import torch
 from hydra import compose, initialize_config_module
-from code_torchrl.runtime import retain_freed_memory
+from code_torchrl.runtime import peak_memory_mb, retain_freed_memory
 from code_torchrl.train import Trainer
 
 env, retain, episodes, updates, run_dir = sys.argv[1], sys.argv[2] == "1", int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
@@ -43,7 +43,7 @@ for _ in range(updates):
 r1 = resource.getrusage(resource.RUSAGE_SELF)
 print(json.dumps({"applied": applied, "wall_s": (time.perf_counter() - t0) / updates,
                   "cpu_s": (time.process_time() - c0) / updates, "faults": (r1.ru_minflt - r0.ru_minflt) / updates,
-                  "peak_mb": r1.ru_maxrss / 1024, "valid_steps": int(batch["collector", "mask"].sum())}))
+                  "peak_mb": peak_memory_mb(), "valid_steps": int(batch["collector", "mask"].sum())}))
 """
 
 
