@@ -58,8 +58,30 @@ def critic_baseline(
         if samples is None:
             raise ValueError("the counterfactual baseline needs its samples [*, n, J, K(, d)]; got samples=None")
         cf, cmask = coalition_counterfactuals(action, samples, vector=vector)  # [*, n, J, K, n(, d)]
-        q = loss._critic(params, st, ob, cf.reshape(*lead, -1, n, *comp), cmask.reshape(*lead, -1, n))
+        cf, cmask = cf.reshape(*lead, -1, n, *comp), cmask.reshape(*lead, -1, n)
+        q = _chunked_over_steps(lambda rows: loss._critic(params, *_rows(rows, st, ob, cf, cmask)), lead, cf.shape[len(lead)])
         return q.reshape(*lead, n, -1).mean(-1)
+
+
+#: joint actions per critic call in the counterfactual baseline: n (n - 1) K of them per step
+#: (560 on 8U4O at K = 10); in one call their activations took gigabytes, each page-faulted in
+#: anew, where calls of this size reuse a few megabytes
+BASELINE_QUERIES_PER_CALL = 2048
+
+
+def _rows(rows: slice, *tensors: torch.Tensor | None) -> list[torch.Tensor | None]:
+    """``tensors`` restricted to the steps ``rows`` of their flattened leading dimensions (``None`` kept)."""
+    return [None if x is None else x[rows] for x in tensors]
+
+
+def _chunked_over_steps(critic, lead: torch.Size, queries: int) -> torch.Tensor:
+    """``critic(rows) -> [rows, queries]`` over all steps of ``lead``, a few steps at a time."""
+    if len(lead) != 1:  # the losses pass the valid steps [N]; other layouts run in one call
+        return critic(slice(None))
+    per_call = max(1, BASELINE_QUERIES_PER_CALL // max(queries, 1))
+    if per_call >= lead[0]:
+        return critic(slice(None))
+    return torch.cat([critic(slice(start, start + per_call)) for start in range(0, lead[0], per_call)])
 
 
 class CoDeLoss(MADDPGLoss):

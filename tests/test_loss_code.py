@@ -135,6 +135,20 @@ def test_batched_baseline_matches_reference_loop():
     assert b.shape == (E, T, 3)
 
 
+def test_the_baseline_computed_a_few_steps_at_a_time_equals_one_call(monkeypatch):
+    import code_torchrl.losses.code as code_module
+
+    loss, actor, critic = make_loss()
+    batch = loss.episode_batch(make_batch()).compact()  # [N] valid steps, as the losses pass them
+    samples = torch.rand(batch.mask.shape[0], 3, 2, K) * 2 - 1
+    obs_j = batch.joint_observation()
+    whole = loss.compute_baseline(batch.state, obs_j, batch.action, samples)
+    monkeypatch.setattr(code_module, "BASELINE_QUERIES_PER_CALL", 2 * 3 * 2 * K)  # two steps a call
+    chunked = loss.compute_baseline(batch.state, obs_j, batch.action, samples)
+    torch.testing.assert_close(chunked, whole)
+    torch.testing.assert_close(chunked, reference_baseline(critic, batch.state, obs_j, batch.action, samples))
+
+
 def test_counterfactual_tensor_layout():
     a = torch.tensor([0.1, 0.2, 0.3])
     u = torch.arange(3 * 2 * 2, dtype=torch.float).reshape(3, 2, 2) + 10

@@ -80,6 +80,22 @@ def test_zero_padding_rows_give_exactly_the_same_action():
     assert torch.equal(action, ref[:, 0])
 
 
+def test_all_zero_observations_are_encoded_as_the_zero_observation():
+    """A replayed batch pads episodes with all-zero observations: the encoder skips them and gives
+    them the zero observation's encoding, so every row equals its own encoding alone."""
+    torch.manual_seed(0)
+    encoder = SetEncoder(3, 8)
+    obs = _observations(batch=12, n=3, m=2)
+    obs[::2] = 0.0  # padding: whole observations of zeros
+    with torch.no_grad():
+        batched = encoder(obs)
+        alone = torch.stack([encoder(obs[b : b + 1, i])[0] for b in range(12) for i in range(3)]).view(12, 3, -1)
+        zero = encoder(torch.zeros(1, 5, 4, 2))[0]
+    torch.testing.assert_close(batched, alone, atol=TOL, rtol=0)
+    assert torch.equal(batched[::2], zero.expand(6, 3, -1))
+    assert batched.shape == (12, 3, encoder.out_dim)
+
+
 def test_parameters_do_not_depend_on_the_swarm():
     def actor(n: int, m: int, encoder: str) -> GRUActor:
         cfg = ALGORITHMS["code"](actor_encoder=encoder)

@@ -64,14 +64,28 @@ class SetEncoder(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         if obs.ndim < 3 or tuple(obs.shape[-2:]) != (4, 2):
             raise ValueError(f"observation of shape {tuple(obs.shape)} does not end with [V, 4, 2]")
+        # A replayed batch pads every episode to the horizon with all-zero observations (most of
+        # an 8U4O batch): encode the observations that hold anything, and give the padding the
+        # encoding of the zero observation, computed once.
+        flat = obs.reshape(-1, *obs.shape[-3:])
+        present = flat.flatten(1).ne(0).any(-1)  # [B]
+        if bool(present.all()):
+            return self._encode(flat).reshape(*obs.shape[:-3], self.out_dim)
+        zero = self._encode(flat.new_zeros(1, *flat.shape[1:]))  # [1, out_dim]
+        out = zero.expand(flat.shape[0], self.out_dim).index_put((present,), self._encode(flat[present]))
+        return out.reshape(*obs.shape[:-3], self.out_dim)
+
+    def _encode(self, obs: torch.Tensor) -> torch.Tensor:
+        """``[B, V, 4, 2] -> [B, 3 * width]``; the object MLP runs on the sensed rows only."""
         rotated = ego_frame(obs)
-        ego = self.ego(torch.cat([rotated[..., 0, :, :].flatten(-2), way_to_target(rotated)], -1))
-        rows = rotated[..., 1:, :, :].flatten(-2)  # [*, V-1, 8]
-        sensed = obs[..., 1:, :, :].flatten(-2).ne(0).any(-1, keepdim=True)  # [*, V-1, 1]
-        index = torch.arange(1, obs.shape[-3], device=obs.device).unsqueeze(-1)  # [V-1, 1]
-        is_uav = (index < self.n_uavs).to(rows.dtype).expand(rows.shape[:-1] + (1,))
-        emb = torch.where(sensed, self.objects(torch.cat([rows, is_uav], -1)), 0.0)  # [*, V-1, width]
-        count = sensed.to(emb.dtype).sum(-2)  # [*, 1]
+        ego = self.ego(torch.cat([rotated[:, 0].flatten(-2), way_to_target(rotated)], -1))
+        rows = rotated[:, 1:].flatten(-2)  # [B, V-1, 8]
+        sensed = obs[:, 1:].flatten(-2).ne(0).any(-1)  # [B, V-1]
+        index = torch.arange(1, obs.shape[-3], device=obs.device)  # [V-1]
+        is_uav = (index < self.n_uavs).to(rows.dtype).expand(rows.shape[:-1]).unsqueeze(-1)
+        inputs = torch.cat([rows, is_uav], -1)[sensed]  # [K, 9]
+        emb = rows.new_zeros(*rows.shape[:-1], self.width).index_put((sensed,), self.objects(inputs))
+        count = sensed.to(emb.dtype).sum(-1, keepdim=True)  # [B, 1]
         mean = emb.sum(-2) / count.clamp_min(1.0)
         peak = emb.amax(-2) if emb.shape[-2] > 0 else torch.zeros_like(ego)
         return torch.cat([ego, mean, peak], -1)
