@@ -4,9 +4,11 @@
 Each (scenario, setting) runs in a fresh process (the setting is process-wide and cannot be
 undone): it trains ``--episodes`` episodes of the large-swarm recipe (``+experiment=curriculum_5u3o``
 from scratch on the scenario: set actor, set critic, the shield) to fill the replay buffer, then
-times ``--updates`` gradient updates on one fixed replayed batch, after one untimed update.
-Prints a markdown table: wall and CPU seconds per update, minor page faults per update, the
-process's peak memory.
+times ``--updates`` gradient updates on one fixed replayed batch, after one untimed update (the
+default 10 include one update that computes CoDe's counterfactual baseline, ``algo.baseline_every=10``,
+as training does).
+Prints a markdown table: wall and CPU seconds per update, minor page faults per update, both split
+into the updates that compute the baseline and the others, the process's peak memory.
 
     python bench/update_memory.py --scenarios 3u2o 5u3o 8u4o
 """
@@ -37,12 +39,24 @@ trainer = Trainer(cfg)
 trainer.run()
 learner, batch = trainer.learner, trainer.buffer.sample()
 learner.update(batch)
+loss = learner.loss
+every = int(getattr(loss, "baseline_every", 0) or 0)  # CoDe's deterministic update: the baseline's k
 r0, t0, c0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter(), time.process_time()
+cpu, faults, with_baseline = [], [], []
 for _ in range(updates):
+    with_baseline.append(every > 0 and int(loss.forward_calls) % every == 0)
+    ra, ca = resource.getrusage(resource.RUSAGE_SELF), time.process_time()
     learner.update(batch)
+    cpu.append(time.process_time() - ca)
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - ra.ru_minflt)
 r1 = resource.getrusage(resource.RUSAGE_SELF)
+def mean(xs, pick):
+    xs = [x for x, b in zip(xs, with_baseline) if b == pick]
+    return sum(xs) / len(xs) if xs else None
 print(json.dumps({"applied": applied, "wall_s": (time.perf_counter() - t0) / updates,
                   "cpu_s": (time.process_time() - c0) / updates, "faults": (r1.ru_minflt - r0.ru_minflt) / updates,
+                  "cpu_baseline_s": mean(cpu, True), "cpu_other_s": mean(cpu, False),
+                  "faults_baseline": mean(faults, True), "faults_other": mean(faults, False),
                   "peak_mb": peak_memory_mb(), "valid_steps": int(batch["collector", "mask"].sum())}))
 """
 
@@ -60,22 +74,24 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenarios", nargs="+", default=["3u2o", "5u3o", "8u4o"])
     parser.add_argument("--episodes", type=int, default=64, help="episodes collected before the timed updates")
-    parser.add_argument("--updates", type=int, default=4, help="timed updates per measurement")
+    parser.add_argument("--updates", type=int, default=10, help="timed updates per measurement")
     args = parser.parse_args()
     if args.episodes < 32 or args.updates < 1:
         sys.exit(f"update_memory: --episodes {args.episodes} / --updates {args.updates} are invalid; "
                  "allowed: --episodes >= 32 (one replayed batch), --updates >= 1")
-    print("| scenario | malloc | s per update (wall / CPU) | page faults per update | peak memory (MB) | valid steps in the batch |")
-    print("|---|---|---|---|---|---|")
+    print("| scenario | malloc | s per update (wall / CPU) | page faults per update | CPU s: update with the baseline / "
+          "the others | page faults: with the baseline / the others | peak memory (MB) | valid steps in the batch |")
+    print("|---|---|---|---|---|---|---|---|")
     for env in args.scenarios:
         for retain in (False, True):
             r = measure(env, retain, args.episodes, args.updates)
             label = "retain freed memory" if retain else "glibc default"
             if retain and not r["applied"]:
                 label += " (not applied: no glibc)"
-            print(f"| {env.upper()} | {label} | {r['wall_s']:.2f} / {r['cpu_s']:.2f} | {r['faults']:,.0f} | "
-                  f"{r['peak_mb']:,.0f} | {r['valid_steps']} |", flush=True)
-
+            split = " / ".join("–" if r[k] is None else f"{r[k]:.2f}" for k in ("cpu_baseline_s", "cpu_other_s"))
+            split_faults = " / ".join("–" if r[k] is None else f"{r[k]:,.0f}" for k in ("faults_baseline", "faults_other"))
+            print(f"| {env.upper()} | {label} | {r['wall_s']:.2f} / {r['cpu_s']:.2f} | {r['faults']:,.0f} | {split} | "
+                  f"{split_faults} | {r['peak_mb']:,.0f} | {r['valid_steps']} |", flush=True)
 
 if __name__ == "__main__":
     main()
