@@ -1,13 +1,18 @@
 """Where ``env.rollout`` with auto-reset spends its time: CPU time per step of its parts.
 
 Wraps the parts of one rollout step in CPU-time counters (``time.thread_time``, so time spent
-waiting for a core on a shared machine is left out): the kernel's step, TorchRL's ``EnvBase.step``
-around it, the new episodes of the finished environments (their scenarios drawn from the pool,
-written into the workspace and observed), putting their rows into the next root tensordict, and
-TorchRL's stacking of the steps into ``[B, T]``; the rest (the policy, ``step_mdp``, TorchRL's loop)
-is what remains of the total. Nested parts are included in their parents.
+waiting for a core on a shared machine is left out). ``env.rollout`` (the direct rollout of
+``SwarmAvoidanceEnv``, ``envs/rollout.py``): the step written into the result's buffers and the
+kernel's part of it, the new episodes of the finished environments (their scenarios drawn from the
+pool, written into the workspace, observed into their rows of the next root) and the root
+tensordicts handed to the policy; with ``--generic``, TorchRL's ``EnvBase.rollout`` on the same
+environment: ``step_and_maybe_reset``, TorchRL's ``EnvBase.step``, the kernel's step, the new
+episodes, their rows put into the next root, and TorchRL's stacking of the steps into ``[B, T]``.
+The rest (the policy, the loop) is what remains of the total. Nested parts are included in their
+parents.
 
     python bench/rollout_anatomy.py --backend native --batch-size 1024
+    python bench/rollout_anatomy.py --backend native --batch-size 1024 --generic
 """
 from __future__ import annotations
 
@@ -19,14 +24,25 @@ import torch
 from tensordict import LazyStackedTensorDict
 from torchrl.envs import EnvBase
 
-from code_torchrl.envs import SwarmAvoidanceEnv, spawn, swarm
+from code_torchrl.envs import SwarmAvoidanceEnv, rollout, spawn, swarm
 from code_torchrl.envs.kernel import BatchedKernel
 from code_torchrl.envs.native import NativeKernel
 
+KERNEL = None  # the backend's kernel class, and its step method for the direct and the generic rollout
 PARTS = [  # (label, owner, attribute); nested parts after their parents
+    ("step into the buffers", swarm.SwarmAvoidanceEnv, "_step_into"),
+    ("  kernel step", KERNEL, "direct"),
+    ("new episodes (draw, write, observe into the next root)", swarm.SwarmAvoidanceEnv, "_reset_into"),
+    ("  scenario draws for the pool", spawn.Spawner, "draw_all"),
+    ("  workspace writes", spawn.Spawner, "write"),
+    ("root tensordicts for the policy (views, carried keys)", swarm, "build"),
+    ("  checking what the policy wrote", swarm, "split_root"),
+    ("stacking the policy's keys", rollout.PolicyKeys, "stacked"),
+]
+GENERIC_PARTS = [
     ("env.step_and_maybe_reset", swarm.SwarmAvoidanceEnv, "step_and_maybe_reset"),
     ("  EnvBase.step", EnvBase, "step"),
-    ("    kernel step", None, "step"),
+    ("    kernel step", KERNEL, "generic"),
     ("  new episodes (draw, write, observe)", swarm.SwarmAvoidanceEnv, "_start_episodes"),
     ("    scenario draws for the pool", spawn.Spawner, "draw_all"),
     ("    workspace writes", spawn.Spawner, "write"),
@@ -56,6 +72,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=1024)
     parser.add_argument("--steps", type=int, default=60, help="steps per rollout")
     parser.add_argument("--rollouts", type=int, default=3, help="timed rollouts (after two untimed ones)")
+    parser.add_argument("--generic", action="store_true", help="TorchRL's EnvBase.rollout instead of env.rollout")
     args = parser.parse_args()
     torch.set_num_threads(1)
     B = args.batch_size
@@ -65,22 +82,30 @@ def main() -> None:
     def policy(td):
         return td.set(("agents", "action"), zero)
 
+    def run():
+        rollout_fn = (lambda *a, **k: EnvBase.rollout(env, *a, **k)) if args.generic else env.rollout
+        rollout_fn(args.steps, policy, auto_reset=True, break_when_any_done=False)
+
     for _ in range(2):  # warm-up: the pool, the allocator
-        env.rollout(args.steps, policy, auto_reset=True, break_when_any_done=False)
+        run()
     spent: dict[str, float] = {}
-    kernel_owner = NativeKernel if args.backend == "native" else BatchedKernel
-    for label, owner, name in PARTS:
-        instrument(kernel_owner if owner is None else owner, name, label, spent)
+    parts = GENERIC_PARTS if args.generic else PARTS
+    kernel = (NativeKernel, {"direct": "step_into", "generic": "step"}) if args.backend == "native" else \
+        (BatchedKernel, {"direct": "step", "generic": "step"})
+    for label, owner, name in parts:
+        if owner is KERNEL:
+            owner, name = kernel[0], kernel[1][name]
+        instrument(owner, name, label, spent)
     t0 = time.thread_time()
     for _ in range(args.rollouts):
-        env.rollout(args.steps, policy, auto_reset=True, break_when_any_done=False)
+        run()
     total = time.thread_time() - t0
     n = args.rollouts * args.steps
-    print(f"backend={args.backend} B={B}: {total / n * 1e6:,.0f} µs of CPU time per step "
+    print(f"{'EnvBase.rollout' if args.generic else 'env.rollout'} backend={args.backend} B={B}: {total / n * 1e6:,.0f} µs of CPU time per step "
           f"({B * n / total / 1e6:.2f} M env-steps/s), of which:")
     print("| part | µs per step | share |")
     print("|---|---:|---:|")
-    for label, _, _ in PARTS:
+    for label, _, _ in parts:
         value = spent.get(label, 0.0) / n
         print(f"| {label} | {value * 1e6:,.0f} | {value / (total / n):.0%} |")
 

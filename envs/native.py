@@ -23,6 +23,8 @@ from .rules import TaskRules
 from .specs import METRIC_KEYS
 from .workspace import Workspace
 
+#: the step's outputs in the kernel's order (the new metrics follow, in ``METRIC_KEYS`` order)
+OUTPUT_KEYS = ("observation", "visible", "state", "done", "terminated", "truncated", "individual_reward", "reward")
 SOURCE = Path(__file__).with_name("native_kernel.cpp")
 _EXTENSION: ModuleType | None = None
 
@@ -79,13 +81,25 @@ class NativeKernel:
 
     def step(self, action: torch.Tensor, metric: dict[str, torch.Tensor]) -> tuple[dict, dict[str, torch.Tensor]]:
         """Advance every environment by one step with ``action`` [B, n] (finite); the outputs and the new metrics."""
-        out = self._kernel.step(action.to(torch.float32).contiguous(), [metric[k].contiguous() for k in METRIC_KEYS])
-        outputs = dict(zip(("observation", "visible", "state", "done", "terminated", "truncated", "individual_reward",
-                            "reward"), out[:8]))
+        out = self._kernel.step(action.to(torch.float32).contiguous(), [metric[k] for k in METRIC_KEYS])
+        outputs = dict(zip(OUTPUT_KEYS, out[:8]))
         return outputs, dict(zip(METRIC_KEYS, out[8:]))
+
+    def step_into(self, action: torch.Tensor, metric: dict[str, torch.Tensor], outs: list[torch.Tensor],
+                  also: list[torch.Tensor | None] | None = None) -> None:
+        """:meth:`step` written into ``outs`` (the outputs, then the new metrics, in :meth:`step`'s order:
+        ``OUTPUT_KEYS``) and, where ``also`` names a tensor, into that one too; [B, ...] tensors whose rows
+        are contiguous at any row stride (time slices of a rollout's [B, T, ...] buffers)."""
+        self._kernel.step_into(action.to(torch.float32).contiguous(), [metric[k] for k in METRIC_KEYS], outs,
+                               also or [])
+
+    def observe_into(self, steps: torch.Tensor, idx: torch.Tensor, outs: list[torch.Tensor]) -> None:
+        """:meth:`observe` of the environments ``idx``, written into their rows of ``outs`` (observation,
+        visibility, state; [B, ...] with contiguous rows at any row stride); the other rows are left alone."""
+        self._kernel.observe_into(steps, idx, outs)
 
     def observe(self, steps: torch.Tensor, idx: torch.Tensor | None = None, compact: bool = False
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Observation [B, n, V, 4, 2], visibility [B, n, V] and state [B, S] of the current state, of every
         environment or of the environments ``idx`` (the other rows zero; with ``compact``, only their k rows)."""
-        return tuple(self._kernel.observe(steps.contiguous(), idx, compact))
+        return tuple(self._kernel.observe(steps, idx, compact))

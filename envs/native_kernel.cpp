@@ -19,6 +19,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <limits>
 #include <vector>
 
@@ -76,54 +77,61 @@ class Kernel {
   // Returns observation, visible, state, done, terminated, truncated, individual_reward, reward,
   // then the new metrics (fresh tensors).
   std::vector<torch::Tensor> step(const torch::Tensor& action, const std::vector<torch::Tensor>& metric) {
+    std::vector<torch::Tensor> outs;
+    std::vector<c10::optional<torch::Tensor>> dest;
+    for (const auto& shape : output_shapes()) {
+      outs.push_back(torch::empty(shape.first, torch::TensorOptions().dtype(shape.second)));
+      dest.emplace_back(outs.back());
+    }
+    step_into(action, metric, dest, {});
+    return outs;
+  }
+
+  // The same step, written into the given outputs (in step's order) instead of fresh tensors, and,
+  // where `also` names a tensor for an output, into that one as well. Each output and metric is
+  // [B, ...] with contiguous rows at any row stride (a time slice [:, t] of a [B, T, ...] buffer), so
+  // a rollout's step lands straight in its buffers: its "next" slice t and its root slice t + 1.
+  void step_into(const torch::Tensor& action, const std::vector<torch::Tensor>& metric,
+                 const std::vector<c10::optional<torch::Tensor>>& outs,
+                 const std::vector<c10::optional<torch::Tensor>>& also) {
     const int64_t B = B_, n = r_.n, V = r_.n + r_.m;
     TORCH_CHECK(action.dtype() == torch::kFloat32 && action.is_contiguous() && action.numel() == B * n,
                 "native kernel: action must be a contiguous float32 [B, n]");
-    auto fo = torch::TensorOptions().dtype(torch::kFloat32);
-    auto bo = torch::TensorOptions().dtype(torch::kBool);
-    auto obs = torch::empty({B, n, V, 4, 2}, fo), state = torch::empty({B, r_.S}, fo);
-    auto visible = torch::empty({B, n, V}, bo);
-    auto done = torch::empty({B, 1}, bo), terminated = torch::empty({B, 1}, bo), truncated = torch::empty({B, 1}, bo);
-    auto r_i = torch::empty({B, n, 1}, fo), reward = torch::empty({B, n, 1}, fo);
-    auto min_uo = torch::empty({B}, fo), min_uu = torch::empty({B}, fo);
-    auto collision = torch::empty({B}, bo), success = torch::empty({B}, bo);
-    auto path = torch::empty({B, n}, fo), energy = torch::empty({B, n}, fo), ep_reward = torch::empty({B}, fo);
-    auto steps = torch::empty({B}, torch::TensorOptions().dtype(torch::kInt64));
-    for (const auto& t : metric) TORCH_CHECK(t.is_contiguous(), "native kernel: metrics must be contiguous");
+    const auto shapes = output_shapes();
+    TORCH_CHECK(metric.size() == 8 && outs.size() == shapes.size() && (also.empty() || also.size() == shapes.size()),
+                "native kernel: expected 8 metrics and 16 outputs");
+    std::vector<Rows> o, extra;
+    for (size_t k = 0; k < shapes.size(); ++k) {
+      TORCH_CHECK(outs[k].has_value(), "native kernel: every output must be given");
+      o.push_back(rows_of(*outs[k], shapes[k]));
+      if (!also.empty() && also[k].has_value()) extra.push_back(rows_of(*also[k], shapes[k]));
+      else extra.push_back(Rows{});
+    }
+    const auto ms = metric_shapes();
+    std::vector<Rows> mi;
+    for (size_t k = 0; k < ms.size(); ++k) mi.push_back(rows_of(metric[k], ms[k]));
     const float* act = action.data_ptr<float>();
-    const float *m_uo = metric[0].data_ptr<float>(), *m_uu = metric[1].data_ptr<float>();
-    const bool *m_coll = metric[2].data_ptr<bool>(), *m_succ = metric[3].data_ptr<bool>();
-    const float *m_path = metric[4].data_ptr<float>(), *m_energy = metric[5].data_ptr<float>();
-    const float* m_ep = metric[6].data_ptr<float>();
-    const int64_t* m_steps = metric[7].data_ptr<int64_t>();
-    Out out{obs.data_ptr<float>(), visible.data_ptr<bool>(), state.data_ptr<float>()};
-    bool *o_done = done.data_ptr<bool>(), *o_term = terminated.data_ptr<bool>(), *o_trunc = truncated.data_ptr<bool>();
-    float *o_ri = r_i.data_ptr<float>(), *o_rew = reward.data_ptr<float>();
-    float *o_uo = min_uo.data_ptr<float>(), *o_uu = min_uu.data_ptr<float>();
-    bool *o_coll = collision.data_ptr<bool>(), *o_succ = success.data_ptr<bool>();
-    float *o_path = path.data_ptr<float>(), *o_energy = energy.data_ptr<float>(), *o_ep = ep_reward.data_ptr<float>();
-    int64_t* o_steps = steps.data_ptr<int64_t>();
     at::parallel_for(0, B, 64, [&](int64_t begin, int64_t end) {
       Scratch s(n, V);
       for (int64_t b = begin; b < end; ++b) {
-        const int64_t stp = m_steps[b] + 1;
-        Step st = step_one(b, act + b * n, s, stp, m_path + b * n, m_energy + b * n, o_path + b * n,
-                           o_energy + b * n);
-        float team = st.team;
-        for (int64_t i = 0; i < n; ++i) {
-          o_ri[b * n + i] = s.r[i];
-          o_rew[b * n + i] = team;
-        }
-        o_done[b] = st.terminated || st.truncated, o_term[b] = st.terminated, o_trunc[b] = st.truncated;
-        o_uo[b] = std::min(m_uo[b], st.min_uo), o_uu[b] = std::min(m_uu[b], st.min_uu);
-        o_coll[b] = m_coll[b] || st.hit, o_succ[b] = m_succ[b] || st.success;
-        o_ep[b] = m_ep[b] + team;
-        o_steps[b] = stp;
-        observe_one(b, s, stp, out, b);
+        const int64_t stp = mi[7].at<int64_t>(b)[0] + 1;
+        Step st = step_one(b, act + b * n, s, stp, mi[4].at<float>(b), mi[5].at<float>(b), o[12].at<float>(b),
+                           o[13].at<float>(b));
+        const float team = st.team;
+        float *o_ri = o[6].at<float>(b), *o_rew = o[7].at<float>(b);
+        for (int64_t i = 0; i < n; ++i) o_ri[i] = s.r[i], o_rew[i] = team;
+        o[3].at<bool>(b)[0] = st.terminated || st.truncated, o[4].at<bool>(b)[0] = st.terminated;
+        o[5].at<bool>(b)[0] = st.truncated;
+        o[8].at<float>(b)[0] = std::min(mi[0].at<float>(b)[0], st.min_uo);
+        o[9].at<float>(b)[0] = std::min(mi[1].at<float>(b)[0], st.min_uu);
+        o[10].at<bool>(b)[0] = mi[2].at<bool>(b)[0] || st.hit, o[11].at<bool>(b)[0] = mi[3].at<bool>(b)[0] || st.success;
+        o[14].at<float>(b)[0] = mi[6].at<float>(b)[0] + team;
+        o[15].at<int64_t>(b)[0] = stp;
+        observe_one(b, s, stp, o[0].at<float>(b), o[1].at<bool>(b), o[2].at<float>(b));
+        for (size_t k = 0; k < extra.size(); ++k)  // the second copy, from the row just written (in cache)
+          if (extra[k].ptr != nullptr) std::memcpy(extra[k].at<char>(b), o[k].at<char>(b), o[k].row_bytes);
       }
     });
-    return {obs, visible, state, done, terminated, truncated, r_i, reward,
-            min_uo, min_uu, collision, success, path, energy, ep_reward, steps};
   }
 
   // The observation of the current state (observation, visible, state) of every environment, or of
@@ -132,22 +140,40 @@ class Kernel {
   // displacements over a step at them, as the batched kernel's prepare_observation does.
   std::vector<torch::Tensor> observe(const torch::Tensor& steps, const c10::optional<torch::Tensor>& idx,
                                      bool compact) {
+    const bool dense = !idx.has_value() || compact;  // every output row gets written
+    const int64_t R = dense && idx.has_value() ? idx->numel() : B_;
+    const auto shapes = output_shapes();
+    std::vector<torch::Tensor> outs;
+    for (int64_t k = 0; k < 3; ++k) {
+      auto shape = shapes[k].first;
+      shape[0] = R;
+      auto options = torch::TensorOptions().dtype(shapes[k].second);
+      outs.push_back(dense ? torch::empty(shape, options) : torch::zeros(shape, options));
+    }
+    observe_into(steps, idx, outs, compact);
+    return outs;
+  }
+
+  // The same observation written into `outs` (observation, visible, state: [R, ...] with contiguous
+  // rows at any row stride): environment idx[k] into row k with `compact`, else into its own row.
+  void observe_into(const torch::Tensor& steps, const c10::optional<torch::Tensor>& idx,
+                    const std::vector<torch::Tensor>& outs, bool compact) {
     const int64_t B = B_, n = r_.n, V = r_.n + r_.m;
-    auto fo = torch::TensorOptions().dtype(torch::kFloat32);
-    auto bo = torch::TensorOptions().dtype(torch::kBool);
     const bool all = !idx.has_value();
-    TORCH_CHECK(steps.dtype() == torch::kInt64 && steps.is_contiguous(), "native kernel: steps must be int64 [B]");
     torch::Tensor rows;
     if (!all) rows = idx->to(torch::kInt64).contiguous();
     const int64_t count = all ? B : rows.numel();
     const int64_t* row = all ? nullptr : rows.data_ptr<int64_t>();
-    const bool dense = all || compact;  // every output row gets written
-    const int64_t R = all ? B : (compact ? count : B);
-    auto obs = dense ? torch::empty({R, n, V, 4, 2}, fo) : torch::zeros({R, n, V, 4, 2}, fo);
-    auto visible = dense ? torch::empty({R, n, V}, bo) : torch::zeros({R, n, V}, bo);
-    auto state = dense ? torch::empty({R, r_.S}, fo) : torch::zeros({R, r_.S}, fo);
-    const int64_t* stp = steps.data_ptr<int64_t>();
-    Out out{obs.data_ptr<float>(), visible.data_ptr<bool>(), state.data_ptr<float>()};
+    const int64_t R = compact && !all ? count : B;
+    const auto shapes = output_shapes();
+    TORCH_CHECK(outs.size() == 3, "native kernel: observe writes 3 outputs");
+    Rows steps_in = rows_of(steps, {{B}, torch::kInt64});
+    Rows o[3];
+    for (int64_t k = 0; k < 3; ++k) {
+      auto shape = shapes[k];
+      shape.first[0] = R;
+      o[k] = rows_of(outs[k], shape);
+    }
     at::parallel_for(0, count, 64, [&](int64_t begin, int64_t end) {
       Scratch s(n, V);
       for (int64_t k = begin; k < end; ++k) {
@@ -155,18 +181,52 @@ class Kernel {
         TORCH_CHECK(b >= 0 && b < B, "native kernel: environment index out of range");
         headings_one(b);
         pairs_one(b, s);
-        observe_one(b, s, stp[b], out, compact ? k : b);
+        const int64_t dst = compact ? k : b;
+        observe_one(b, s, steps_in.at<int64_t>(b)[0], o[0].at<float>(dst), o[1].at<bool>(dst), o[2].at<float>(dst));
       }
     });
-    return {obs, visible, state};
   }
 
  private:
-  struct Out {
-    float* obs;
-    bool* visible;
-    float* state;
+  // rows of a [R, ...] tensor: row r at ptr + r * stride bytes, each row contiguous (row_bytes long)
+  struct Rows {
+    char* ptr = nullptr;
+    int64_t stride = 0, row_bytes = 0;
+    template <class T>
+    T* at(int64_t r) const { return reinterpret_cast<T*>(ptr + r * stride); }
   };
+  using Shape = std::pair<std::vector<int64_t>, c10::ScalarType>;
+
+  static Rows rows_of(const torch::Tensor& t, const Shape& shape) {
+    TORCH_CHECK(t.device().is_cpu() && t.scalar_type() == shape.second && t.sizes().vec() == shape.first,
+                "native kernel: an output or metric has the wrong shape, dtype or device");
+    int64_t expect = 1;
+    for (int64_t d = t.dim() - 1; d >= 1; --d) {
+      TORCH_CHECK(t.size(d) == 1 || t.stride(d) == expect, "native kernel: rows must be contiguous");
+      expect *= t.size(d);
+    }
+    return Rows{static_cast<char*>(t.data_ptr()), t.stride(0) * static_cast<int64_t>(t.element_size()),
+                expect * static_cast<int64_t>(t.element_size())};
+  }
+
+  // step's outputs: observation, visible, state, done, terminated, truncated, individual_reward, reward,
+  // then the metrics (METRIC_KEYS order)
+  std::vector<Shape> output_shapes() const {
+    const int64_t B = B_, n = r_.n, V = r_.n + r_.m;
+    std::vector<Shape> shapes = {{{B, n, V, 4, 2}, torch::kFloat32}, {{B, n, V}, torch::kBool},
+                                 {{B, r_.S}, torch::kFloat32},       {{B, 1}, torch::kBool},
+                                 {{B, 1}, torch::kBool},             {{B, 1}, torch::kBool},
+                                 {{B, n, 1}, torch::kFloat32},       {{B, n, 1}, torch::kFloat32}};
+    for (const auto& m : metric_shapes()) shapes.push_back(m);
+    return shapes;
+  }
+
+  std::vector<Shape> metric_shapes() const {
+    const int64_t B = B_, n = r_.n;
+    return {{{B}, torch::kFloat32}, {{B}, torch::kFloat32}, {{B}, torch::kBool},       {{B}, torch::kBool},
+            {{B, n}, torch::kFloat32}, {{B, n}, torch::kFloat32}, {{B}, torch::kFloat32}, {{B}, torch::kInt64}};
+  }
+
   // one environment's pair table (column-major like the batched kernel's: UAV i, column c)
   struct Scratch {
     std::vector<float> rx, ry, mx, my, turn, r, to_tx, to_ty, d2t;
@@ -336,14 +396,12 @@ class Kernel {
     return st;
   }
 
-  // observation, visibility and state of environment b, into output row `dst`, from the pair table
-  // in `s` (positions relative to each ego, displacements relative to the ego's) and the workspace
-  void observe_one(int64_t b, const Scratch& s, int64_t stp, const Out& out, int64_t dst) const {
-    const int64_t n = r_.n, m = r_.m, V = r_.n + r_.m, K = V - 1, S = r_.S;
+  // observation, visibility and state of environment b, into the output rows `obs`, `vis`, `state`,
+  // from the pair table in `s` (positions relative to each ego, displacements relative to the ego's)
+  // and the workspace
+  void observe_one(int64_t b, const Scratch& s, int64_t stp, float* obs, bool* vis, float* state) const {
+    const int64_t n = r_.n, m = r_.m, V = r_.n + r_.m, K = V - 1;
     float *HU = heading_unit(), *ACT = active(), *CW = current_wp(), *P = present();
-    float* obs = out.obs + dst * n * V * 8;
-    bool* vis = out.visible + dst * n * V;
-    float* state = out.state + dst * S;
     for (int64_t i = 0; i < n; ++i) {
       const float hx = HU[(i * 2) * B_ + b], hy = HU[(i * 2 + 1) * B_ + b], act = nb(ACT, i, b);
       const float px = obj(i, 0, b) * r_.inv_w, py = obj(i, 1, b) * r_.inv_l;
@@ -393,6 +451,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   pybind11::class_<Kernel>(m, "Kernel")
       .def(pybind11::init<std::vector<int64_t>, std::vector<double>, std::vector<torch::Tensor>>())
       .def("step", &Kernel::step)
+      .def("step_into", &Kernel::step_into, pybind11::arg("action"), pybind11::arg("metric"), pybind11::arg("outs"),
+           pybind11::arg("also") = std::vector<c10::optional<torch::Tensor>>{})
+      .def("observe_into", &Kernel::observe_into, pybind11::arg("steps"), pybind11::arg("idx"), pybind11::arg("outs"),
+           pybind11::arg("compact") = false)
       .def("observe", &Kernel::observe, pybind11::arg("steps"), pybind11::arg("idx") = pybind11::none(),
            pybind11::arg("compact") = false);
 }

@@ -19,23 +19,33 @@ parameters, and ``docs/performance.md`` for the throughput.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Callable, Iterable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict import LazyStackedTensorDict
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import _make_compatible_policy
 
 from ._scalar import ScalarKernel
 from .kernel import BatchedKernel
-from .native import NativeKernel
+from .native import OUTPUT_KEYS, NativeKernel
 from .partial import ResetObserver, merge_reset_rows, put_reset_rows, rows_mergeable
 from .physics import wrap_angle
 from .render import render_scene
+from .rollout import Key, PolicyKeys, RolloutBuffers, build, leaves, split_root
 from .rules import TaskRules
 from .spawn import Spawner
-from .specs import check_arguments, make_specs, zero_metrics
+from .specs import METRIC_KEYS, check_arguments, make_specs, zero_metrics
 from .state import StateAccess
 from .workspace import Workspace
+
+
+#: the keys of the compiled step's outputs, in its order (the outputs, then the new metrics)
+STEP_KEYS: tuple[Key, ...] = tuple(
+    ("agents", key) if key in ("observation", "visible", "individual_reward", "reward") else (key,) for key in OUTPUT_KEYS
+) + tuple(("metrics", key) for key in METRIC_KEYS)
+_MIN_DISTANCES = ("min_dist_u2u", "min_dist_u2o")
 
 
 def _rule(name: str) -> property:
@@ -183,11 +193,13 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         return seed
 
     # ------------------------------------------------------------------ outputs
-    def _pack(self, agents: dict, root: dict) -> TensorDict:
-        """Output tensordict built without per-leaf validation (every shape is right by construction)."""
+    def _pack(self, agents: dict, root: dict, metrics: dict[str, torch.Tensor] | None = None) -> TensorDict:
+        """Output tensordict built without per-leaf validation (every shape is right by construction);
+        ``metrics``: the running metrics by default."""
         dev = self.device
         root["agents"] = TensorDict._new_unsafe(agents, batch_size=self._agents_bs, device=dev)
-        root["metrics"] = TensorDict._new_unsafe(dict(self._metric), batch_size=self.batch_size, device=dev)
+        root["metrics"] = TensorDict._new_unsafe(dict(self._metric if metrics is None else metrics),
+                                                 batch_size=self.batch_size, device=dev)
         return TensorDict._new_unsafe(root, batch_size=self.batch_size, device=dev)
 
     def _record(self) -> None:
@@ -251,8 +263,7 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         a full-batch reset tensordict to build and merge; anything but the plain case (hooks, recorded
         trajectories, other devices, tensordicts of other types) takes TorchRL's path.
         """
-        if (self._post_step_mdp_hooks is not None or self.record_trajectories or tensordict.device != self.device
-                or self.__dict__.get("_torchrl_native_autoreset", False) or self.reset_keys != ["_reset"]):
+        if not self._direct_steps_apply() or tensordict.device != self.device:
             return super().step_and_maybe_reset(tensordict)
         tensordict = self.step(tensordict)
         root = self._step_mdp(tensordict)
@@ -267,6 +278,179 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         put_reset_rows(root, self._start_episodes(idx), idx)
         return tensordict, root
 
+    def rollout(
+        self,
+        max_steps: int,
+        policy: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        callback: Callable | None = None,
+        *,
+        actions: Iterable | None = None,
+        auto_reset: bool = True,
+        auto_cast_to_device: bool = False,
+        break_when_any_done: bool | None = None,
+        break_when_all_done: bool | None = None,
+        return_contiguous: bool | None = False,
+        tensordict: TensorDictBase | None = None,
+        set_truncated: bool = False,
+        out=None,
+        trust_policy: bool = False,
+        storing_device=None,
+        set_state: bool | None = None,
+    ) -> TensorDictBase:
+        """TorchRL's ``EnvBase.rollout``. With auto-reset and no early stop (``auto_reset=True,
+        break_when_any_done=False``), and nothing else asked of it (no callback, ``actions``, ``out``,
+        casting or storing device, ``set_truncated``; ``tensordict`` None or a plain ``TensorDict``), each
+        step is written straight into the result's ``[B, T]`` buffers (:mod:`code_torchrl.envs.rollout`):
+        the same tensordict, tensor for tensor, without a per-step copy and the stacking at the end.
+        Everything else is TorchRL's rollout."""
+        direct = (auto_reset and break_when_any_done is False and not break_when_all_done and callback is None
+                  and actions is None and not auto_cast_to_device and not set_truncated and out is None
+                  and storing_device is None and max_steps >= 1 and not self._has_dynamic_specs
+                  and (tensordict is None or (type(tensordict) is TensorDict and tensordict.batch_size == self.batch_size))
+                  and self._direct_steps_apply())
+        if not direct:
+            return super().rollout(
+                max_steps, policy, callback, actions=actions, auto_reset=auto_reset,
+                auto_cast_to_device=auto_cast_to_device, break_when_any_done=break_when_any_done,
+                break_when_all_done=break_when_all_done, return_contiguous=return_contiguous, tensordict=tensordict,
+                set_truncated=set_truncated, out=out, trust_policy=trust_policy, storing_device=storing_device,
+                set_state=set_state)
+        # the policy as TorchRL's rollout prepares it (a random one where none is given)
+        policy = self.rand_action if policy is None else _make_compatible_policy(
+            policy, self.observation_spec, env=self, fast_wrap=True, trust_policy=trust_policy)
+        return self._direct_rollout(max_steps, policy, self.reset(tensordict, set_state=set_state),
+                                    True if return_contiguous is None else bool(return_contiguous))
+
+    def _direct_steps_apply(self) -> bool:
+        """Whether the direct step-and-reset (and rollout) gives TorchRL's result: no hooks, recorded
+        trajectories, compiled or natively auto-resetting step, or nested reset keys."""
+        return (self._post_step_mdp_hooks is None and not self.record_trajectories
+                and self.__dict__.get("_compiled_step_and_maybe_reset", None) is None
+                and not self.__dict__.get("_torchrl_native_autoreset", False) and self.reset_keys == ["_reset"])
+
+    def _direct_rollout(self, T: int, policy: Callable[[TensorDictBase], TensorDictBase], first: TensorDictBase,
+                        contiguous: bool) -> TensorDictBase:
+        """The rollout of :meth:`rollout` from the reset tensordict ``first``, written into [B, T] buffers."""
+        if type(first) is not TensorDict or first.device != self.device:
+            return self._generic_rest([], first, policy, T, contiguous, called=False)
+        buffers = RolloutBuffers(first, self._next_layout(), T)
+        views = buffers.root_views(0)
+        for key, view in views.items():
+            view.copy_(first.get(key))
+        template = first
+        own = PolicyKeys()
+        carried = {key: val for key, val in leaves(first).items() if key not in views}
+        for t in range(T):
+            root = build(template, {**views, **carried})
+            root.update(policy(root))  # as TorchRL's loop: the policy may return another tensordict
+            mine = split_root(root, views, None if t == 0 else list(own.carried))
+            if mine is None:  # a structure the buffers do not hold: TorchRL's loop from here
+                return self._generic_rest(self._steps_so_far(buffers, own, template, t), root, policy, T - t,
+                                          contiguous, called=True)
+            template = root if t == 0 else template
+            own.record(mine)
+            after = None if t == T - 1 else buffers.root_views(t + 1)
+            self._step_into(self._action(root), buffers.next_views(t), after)
+            if after is not None:
+                views, carried = after, self._reset_into(template, after, own)
+                if isinstance(carried, TensorDictBase):  # a full reset gave an unusual structure
+                    return self._generic_rest(self._steps_so_far(buffers, own, template, t + 1), carried, policy,
+                                              T - t - 1, contiguous, called=False)
+        self._metric = {key: val.clone() for key, val in self._metric.items()}  # not views of the result
+        result = build(template, {**buffers.root, **own.stacked()}, batch=(self.batch_size[0], T))
+        nxt = build(self._next_td(buffers.next_views(0)), buffers.next, batch=(self.batch_size[0], T))
+        result._set_str("next", nxt, validated=True, inplace=False)
+        result.refine_names(..., "time")  # as TorchRL's rollout names its result
+        return result
+
+    def _next_layout(self) -> dict[Key, tuple[torch.Size, torch.dtype]]:
+        """Shape (after the batch dimension) and dtype of each output of a step, in :data:`STEP_KEYS` order."""
+        n, V = self.n_uavs, self.n_objects
+        flag = (torch.Size((1,)), torch.bool)
+        shapes = [(torch.Size((n, V, 4, 2)), torch.float32), (torch.Size((n, V)), torch.bool),
+                  (torch.Size((self.state_dim,)), torch.float32), flag, flag, flag,
+                  (torch.Size((n, 1)), torch.float32), (torch.Size((n, 1)), torch.float32)]
+        shapes += [(val.shape[1:], val.dtype) for val in (self._metric[key] for key in METRIC_KEYS)]
+        return dict(zip(STEP_KEYS, shapes))
+
+    def _next_td(self, views: dict[Key, torch.Tensor]) -> TensorDict:
+        """The ``"next"`` tensordict of a step from its outputs ``views`` (keyed as :data:`STEP_KEYS`)."""
+        agents = {key: views[("agents", key)] for key in ("observation", "visible", "individual_reward", "reward")}
+        return self._pack(agents, {key: views[(key,)] for key in ("state", "done", "terminated", "truncated")},
+                          {key: views[("metrics", key)] for key in METRIC_KEYS})
+
+    def _step_into(self, action: torch.Tensor, nxt: dict[Key, torch.Tensor], after: dict[Key, torch.Tensor] | None
+                   ) -> None:
+        """One step, its outputs written into ``nxt`` and (but the reward) ``after``, the next root's
+        views; the running metrics then are those views."""
+        if self._native is not None:
+            self._check_finite(action)
+            self._native.step_into(action.view(self._agents_bs), self._metric, [nxt[key] for key in STEP_KEYS],
+                                   None if after is None else [after.get(key) for key in STEP_KEYS])
+        else:
+            out = self._advance(action, None)
+            for key, val in zip(STEP_KEYS, [out[name] for name in OUTPUT_KEYS] + [self._metric[k] for k in METRIC_KEYS]):
+                nxt[key].copy_(val)
+                if after is not None and key in after:
+                    after[key].copy_(val)
+        self._metric = {key: (nxt if after is None else after)[("metrics", key)] for key in METRIC_KEYS}
+
+    def _reset_into(self, template: TensorDict, after: dict[Key, torch.Tensor], own: PolicyKeys
+                    ) -> dict[Key, torch.Tensor] | TensorDictBase:
+        """New episodes for the environments the step finished, written into their rows of the next root's
+        views ``after``; the policy's keys to carry into that root (or, where a full reset returned a
+        structure the buffers do not hold, that next root)."""
+        done = after[("done",)]
+        if not bool(done.any()):
+            return own.carried
+        if bool(done.all()):  # a full reset (every environment at once, at B = 1 every time): TorchRL's path
+            root = self.maybe_reset(build(template, {**after, **own.carried}))
+            carried = split_root(root, after, list(own.carried)) if type(root) is TensorDict else None
+            if carried is None:
+                return root
+            own.carried = carried
+            return carried
+        idx = done.view(-1).nonzero().squeeze(-1)
+        self._begin_episodes(idx, in_place=True)
+        rows = (after[("agents", "observation")], after[("agents", "visible")], after[("state",)])
+        if self._native is not None:
+            self._native.observe_into(self._metric["steps"], idx, list(rows))
+        else:
+            for out, val in zip(rows, self._observe_rows(idx, self._metric["steps"])):
+                out.index_copy_(0, idx, val)
+        for key in (("done",), ("terminated",), ("truncated",), ("agents", "individual_reward")):
+            after[key].index_fill_(0, idx, 0)  # what a reset returns there
+        own.zero_rows(idx)
+        return own.carried
+
+    def _steps_so_far(self, buffers: RolloutBuffers, own: PolicyKeys, template: TensorDict, t: int
+                      ) -> list[TensorDictBase]:
+        """The first ``t`` steps as the tensordicts TorchRL's loop keeps (copies, as a lazy stack of views
+        would keep the whole buffers alive)."""
+        steps = []
+        for s in range(t):
+            td = build(template, {**buffers.root_views(s), **own.steps[s]})
+            td._set_str("next", self._next_td(buffers.next_views(s)), validated=True, inplace=False)
+            steps.append(td.clone())
+        return steps
+
+    def _generic_rest(self, steps: list[TensorDictBase], root: TensorDictBase,
+                      policy: Callable[[TensorDictBase], TensorDictBase], remaining: int, contiguous: bool,
+                      called: bool) -> TensorDictBase:
+        """TorchRL's ``_rollout_nonstop`` and stacking, by hand from a running root on (``called``: the
+        policy already ran on it), for structures the direct rollout does not hold."""
+        for i in range(remaining):
+            if i or not called:
+                root.update(policy(root))
+            if i == remaining - 1:
+                steps.append(self.step(root))
+            else:
+                td, root = self.step_and_maybe_reset(root)
+                steps.append(td)
+        result = torch.stack(steps, 1) if contiguous else LazyStackedTensorDict.maybe_dense_stack(steps, 1)
+        result.refine_names(..., "time")
+        return result
+
     def _reset_rows_template(self) -> TensorDict:
         """The structure of :meth:`_start_episodes`'s output (no rows), to check a root tensordict against."""
         if self._rows_template is None:
@@ -278,24 +462,29 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
     def _start_episodes(self, idx: torch.Tensor) -> TensorDict:
         """New episodes in the environments ``idx`` (a non-empty index tensor); their reset outputs, k rows."""
         self._begin_episodes(idx)
-        steps = self._metric["steps"]
-        if self._native is not None:
-            obs, visible, state = self._native.observe(steps, idx, compact=True)
-        elif self._reset_observer.worthwhile(idx.numel()):
-            self._kernel.prepare_headings()
-            obs, visible, state = self._reset_observer.observe(idx, steps, compact=True)
-        else:
-            obs, visible, state = (x.index_select(0, idx) for x in self._observe_all())
+        obs, visible, state = self._observe_rows(idx, self._metric["steps"])
         return self._reset_rows(obs, visible, state, {key: val.index_select(0, idx) for key, val in self._metric.items()})
 
-    def _begin_episodes(self, idx: torch.Tensor) -> None:
-        """Scenarios from the pool for the environments ``idx``, and their running metrics restarted."""
+    def _observe_rows(self, idx: torch.Tensor, steps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Observation, visibility and state of the environments ``idx`` only (k rows): the new episodes'."""
+        if self._native is not None:
+            return self._native.observe(steps, idx, compact=True)
+        if self._reset_observer.worthwhile(idx.numel()):
+            self._kernel.prepare_headings()
+            return self._reset_observer.observe(idx, steps, compact=True)
+        return tuple(x.index_select(0, idx) for x in self._observe_all())
+
+    def _begin_episodes(self, idx: torch.Tensor, in_place: bool = False) -> None:
+        """Scenarios from the pool for the environments ``idx``, and their running metrics restarted (in new
+        tensors, or ``in_place`` in the current ones: the direct rollout's buffers, which nothing has read yet)."""
         t = self._spawn.draw_some(idx.numel())
         self._spawn.write(t, idx)
-        self._metric = {
-            key: (val.index_copy(0, idx, t[key]) if key in ("min_dist_u2u", "min_dist_u2o") else val.index_fill(0, idx, 0))
-            for key, val in self._metric.items()
-        }
+        if in_place:
+            for key, val in self._metric.items():
+                val.index_copy_(0, idx, t[key]) if key in _MIN_DISTANCES else val.index_fill_(0, idx, 0)
+            return
+        self._metric = {key: (val.index_copy(0, idx, t[key]) if key in _MIN_DISTANCES else val.index_fill(0, idx, 0))
+                        for key, val in self._metric.items()}
 
     def _reset_rows(self, obs: torch.Tensor, visible: torch.Tensor, state: torch.Tensor,
                     metrics: dict[str, torch.Tensor]) -> TensorDict:
@@ -331,15 +520,8 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         return super()._reset_proc_data(tensordict, tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get(("agents", "action"))
-        if action.shape != self._action_shape:
-            raise ValueError(f"SwarmAvoidanceEnv.step: ('agents', 'action') has shape {list(action.shape)}; "
-                             f"allowed: {list(self._action_shape)} (batch, UAVs, 1), as action_spec says")
-        partial = tensordict.get("_step", None)
-        if self.use_scalar_step and partial is None:
-            out, self._metric = self._scalar.step(action, self._metric)
-        else:
-            out = self._batched_step(action.view(self._agents_bs), partial)
+        action = self._action(tensordict)
+        out = self._advance(action, tensordict.get("_step", None))
         self._record()
         return self._pack(
             {"observation": out["observation"], "visible": out["visible"],
@@ -347,10 +529,29 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
             {"state": out["state"], "done": out["done"], "terminated": out["terminated"], "truncated": out["truncated"]},
         )
 
-    def _batched_step(self, action: torch.Tensor, partial: torch.Tensor | None) -> dict[str, torch.Tensor]:
-        """The batched kernel's step; the environments that ``partial`` [B] marks False stay as they were."""
+    def _action(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The action [B, n, 1] of ``tensordict``, its shape checked (one ``Size`` comparison)."""
+        action = tensordict.get(("agents", "action"))
+        if action.shape != self._action_shape:
+            raise ValueError(f"SwarmAvoidanceEnv.step: ('agents', 'action') has shape {list(action.shape)}; "
+                             f"allowed: {list(self._action_shape)} (batch, UAVs, 1), as action_spec says")
+        return action
+
+    def _advance(self, action: torch.Tensor, partial: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """One step of the physics with ``action`` [B, n, 1]: the step's outputs (``self._metric`` updated)."""
+        if self.use_scalar_step and partial is None:
+            out, self._metric = self._scalar.step(action, self._metric)
+            return out
+        return self._batched_step(action.view(self._agents_bs), partial)
+
+    @staticmethod
+    def _check_finite(action: torch.Tensor) -> None:
         if not math.isfinite(float(action.sum())) and not bool(torch.isfinite(action).all()):
             raise ValueError("SwarmAvoidanceEnv.step: action contains NaN or inf; allowed: finite values in [-1, 1]")
+
+    def _batched_step(self, action: torch.Tensor, partial: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """The batched kernel's step; the environments that ``partial`` [B] marks False stay as they were."""
+        self._check_finite(action)
         snap = None
         if partial is not None:
             partial = partial.reshape(self.batch_size[0])
