@@ -46,6 +46,10 @@ STEP_KEYS: tuple[Key, ...] = tuple(
     ("agents", key) if key in ("observation", "visible", "individual_reward", "reward") else (key,) for key in OUTPUT_KEYS
 ) + tuple(("metrics", key) for key in METRIC_KEYS)
 _MIN_DISTANCES = ("min_dist_u2u", "min_dist_u2o")
+# the direct rollout up to this batch size: its writes land in rows T apart in the [B, T] buffers, which
+# at B = 1024 (3U2O, 60 steps) measured 1.25-2x faster than TorchRL's rollout, at B = 16384 (20 steps)
+# 1.4x slower (the step's strided writes no longer fit the caches); the crossover is not measured
+DIRECT_ROLLOUT_MAX_BATCH = 2048
 
 
 def _rule(name: str) -> property:
@@ -306,6 +310,7 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         direct = (auto_reset and break_when_any_done is False and not break_when_all_done and callback is None
                   and actions is None and not auto_cast_to_device and not set_truncated and out is None
                   and storing_device is None and max_steps >= 1 and not self._has_dynamic_specs
+                  and self.batch_size[0] <= DIRECT_ROLLOUT_MAX_BATCH
                   and (tensordict is None or (type(tensordict) is TensorDict and tensordict.batch_size == self.batch_size))
                   and self._direct_steps_apply())
         if not direct:
