@@ -30,13 +30,13 @@ from code_torchrl.envs.native import NativeKernel
 
 KERNEL = None  # the backend's kernel class, and its step method for the direct and the generic rollout
 PARTS = [  # (label, owner, attribute); nested parts after their parents
-    ("step into the buffers", swarm.SwarmAvoidanceEnv, "_step_into"),
+    ("step into the buffers", rollout.DirectRollout, "_step_into"),
     ("  kernel step", KERNEL, "direct"),
-    ("new episodes (draw, write, observe into the next root)", swarm.SwarmAvoidanceEnv, "_reset_into"),
+    ("new episodes (draw, write, observe into the next root)", rollout.DirectRollout, "_reset_into"),
     ("  scenario draws for the pool", spawn.Spawner, "draw_all"),
     ("  workspace writes", spawn.Spawner, "write"),
-    ("root tensordicts for the policy (views, carried keys)", swarm, "build"),
-    ("  checking what the policy wrote", swarm, "split_root"),
+    ("root tensordicts for the policy (views, carried keys)", rollout, "build"),
+    ("  checking what the policy wrote", rollout, "split_root"),
     ("stacking the policy's keys", rollout.PolicyKeys, "stacked"),
 ]
 GENERIC_PARTS = [
@@ -55,12 +55,17 @@ def instrument(owner, name: str, label: str, spent: dict[str, float]) -> None:
     """Replace ``owner.name`` (a function, a method or a classmethod, looked up as the caller does)
     with one that adds its CPU time to ``spent[label]``."""
     inner: Callable = getattr(owner, name)
+    depth = [0]  # a recursive call (``build`` of a nested tensordict) is counted in the outermost one
 
     def timed(*args, **kwargs):
+        if depth[0]:
+            return inner(*args, **kwargs)
+        depth[0] += 1
         t0 = time.thread_time()
         try:
             return inner(*args, **kwargs)
         finally:
+            depth[0] -= 1
             spent[label] = spent.get(label, 0.0) + time.thread_time() - t0
 
     setattr(owner, name, timed)

@@ -98,6 +98,17 @@ class NativeKernel:
         visibility, state; [B, ...] with contiguous rows at any row stride); the other rows are left alone."""
         self._kernel.observe_into(steps, idx, outs)
 
+    @staticmethod
+    def put_columns(dsts: list[torch.Tensor], srcs: list[torch.Tensor], idx: torch.Tensor, dim: int) -> None:
+        """``dst.index_copy_(dim, idx, src)`` for each pair, in one call (a new episode's tables: some twenty
+        small writes, each costing more in dispatch than in copying)."""
+        load_extension().put_columns(dsts, srcs, idx, dim)
+
+    @staticmethod
+    def fill_columns(dsts: list[torch.Tensor], values: list[float], idx: torch.Tensor, dim: int) -> None:
+        """``dst.index_fill_(dim, idx, value)`` for each pair, in one call."""
+        load_extension().fill_columns(dsts, [float(v) for v in values], idx, dim)
+
     def observe(self, steps: torch.Tensor, idx: torch.Tensor | None = None, compact: bool = False
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Observation [B, n, V, 4, 2], visibility [B, n, V] and state [B, S] of the current state, of every

@@ -445,9 +445,99 @@ class Kernel {
   std::vector<int64_t> columns_;
 };
 
+// New episodes start in a few environments at a time: their columns of some twenty workspace tables
+// (and rows of the running metrics) are written. Per table, index_copy_ / index_fill_ cost a few µs of
+// dispatch for a few hundred numbers; these write them all in one call, with the same values.
+
+// Calls `body(dst_offset, src_offset)` for every position of the dimensions of `dst` other than `dim`
+// (in elements; `src`, if given, has the same sizes there).
+template <class F>
+void for_each_outer(const torch::Tensor& dst, const torch::Tensor* src, int64_t dim, F body) {
+  const int64_t d = dst.dim();
+  int64_t outer = 1;
+  for (int64_t j = 0; j < d; ++j)
+    if (j != dim) outer *= dst.size(j);
+  std::vector<int64_t> pos(d, 0);
+  for (int64_t o = 0; o < outer; ++o) {
+    int64_t a = 0, b = 0;
+    for (int64_t j = 0; j < d; ++j) {
+      a += pos[j] * dst.stride(j);
+      if (src != nullptr) b += pos[j] * src->stride(j);
+    }
+    body(a, b);
+    for (int64_t j = d - 1; j >= 0; --j) {
+      if (j == dim) continue;
+      if (++pos[j] < dst.size(j)) break;
+      pos[j] = 0;
+    }
+  }
+}
+
+int64_t checked_dim(const torch::Tensor& t, int64_t dim) {
+  TORCH_CHECK(t.device().is_cpu() && t.dim() > 0, "put_columns: CPU tensors with a batch dimension expected");
+  return dim < 0 ? dim + t.dim() : dim;
+}
+
+torch::Tensor checked_index(const torch::Tensor& idx) {
+  TORCH_CHECK(idx.device().is_cpu() && idx.dim() == 1, "put_columns: idx must be a 1-d CPU index tensor");
+  return idx.to(torch::kInt64).contiguous();
+}
+
+// dst.index_copy_(dim, idx, src) for each pair (src[k] holds the values of environment idx[k]).
+void put_columns(const std::vector<torch::Tensor>& dsts, const std::vector<torch::Tensor>& srcs,
+                 const torch::Tensor& idx, int64_t dim) {
+  TORCH_CHECK(dsts.size() == srcs.size(), "put_columns: as many sources as destinations expected");
+  const torch::Tensor rows = checked_index(idx);
+  const int64_t k = rows.numel(), *row = rows.data_ptr<int64_t>();
+  for (size_t i = 0; i < dsts.size(); ++i) {
+    const torch::Tensor &dst = dsts[i], &src = srcs[i];
+    const int64_t d = checked_dim(dst, dim);
+    TORCH_CHECK(src.dim() == dst.dim() && src.scalar_type() == dst.scalar_type() && src.size(d) == k,
+                "put_columns: a source's dtype or shape does not match its destination");
+    for (int64_t j = 0; j < dst.dim(); ++j)
+      TORCH_CHECK(j == d || src.size(j) == dst.size(j), "put_columns: a source's shape does not match");
+    for (int64_t c = 0; c < k; ++c)
+      TORCH_CHECK(row[c] >= 0 && row[c] < dst.size(d), "put_columns: environment index out of range");
+    const int64_t ds = dst.stride(d), ss = src.stride(d);
+    AT_DISPATCH_ALL_TYPES_AND(at::ScalarType::Bool, dst.scalar_type(), "put_columns", [&] {
+      scalar_t* out = dst.data_ptr<scalar_t>();
+      const scalar_t* in = src.data_ptr<scalar_t>();
+      for_each_outer(dst, &src, d, [&](int64_t a, int64_t b) {
+        for (int64_t c = 0; c < k; ++c) out[a + row[c] * ds] = in[b + c * ss];
+      });
+    });
+  }
+}
+
+// dst.index_fill_(dim, idx, value) for each pair.
+void fill_columns(const std::vector<torch::Tensor>& dsts, const std::vector<double>& values,
+                  const torch::Tensor& idx, int64_t dim) {
+  TORCH_CHECK(dsts.size() == values.size(), "fill_columns: as many values as destinations expected");
+  const torch::Tensor rows = checked_index(idx);
+  const int64_t k = rows.numel(), *row = rows.data_ptr<int64_t>();
+  for (size_t i = 0; i < dsts.size(); ++i) {
+    const torch::Tensor& dst = dsts[i];
+    const int64_t d = checked_dim(dst, dim);
+    for (int64_t c = 0; c < k; ++c)
+      TORCH_CHECK(row[c] >= 0 && row[c] < dst.size(d), "fill_columns: environment index out of range");
+    const int64_t ds = dst.stride(d);
+    AT_DISPATCH_ALL_TYPES_AND(at::ScalarType::Bool, dst.scalar_type(), "fill_columns", [&] {
+      scalar_t* out = dst.data_ptr<scalar_t>();
+      const scalar_t value = static_cast<scalar_t>(values[i]);
+      for_each_outer(dst, nullptr, d, [&](int64_t a, int64_t) {
+        for (int64_t c = 0; c < k; ++c) out[a + row[c] * ds] = value;
+      });
+    });
+  }
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("put_columns", &put_columns, pybind11::arg("dsts"), pybind11::arg("srcs"), pybind11::arg("idx"),
+        pybind11::arg("dim"));
+  m.def("fill_columns", &fill_columns, pybind11::arg("dsts"), pybind11::arg("values"), pybind11::arg("idx"),
+        pybind11::arg("dim"));
   pybind11::class_<Kernel>(m, "Kernel")
       .def(pybind11::init<std::vector<int64_t>, std::vector<double>, std::vector<torch::Tensor>>())
       .def("step", &Kernel::step)

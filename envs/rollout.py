@@ -17,10 +17,31 @@ side); the per-step bookkeeping it reproduces is TorchRL's ``_rollout_nonstop``,
 """
 from __future__ import annotations
 
+import math
+import mmap
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable
+
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
+
+from .native import OUTPUT_KEYS
+from .specs import METRIC_KEYS
+
+if TYPE_CHECKING:
+    from .swarm import SwarmAvoidanceEnv
 
 Key = tuple[str, ...]
+Policy = Callable[[TensorDictBase], TensorDictBase]
+
+#: the keys of a step's outputs in the compiled kernel's order (the outputs, then the new metrics)
+STEP_KEYS: tuple[Key, ...] = tuple(
+    ("agents", key) if key in ("observation", "visible", "individual_reward", "reward") else (key,) for key in OUTPUT_KEYS
+) + tuple(("metrics", key) for key in METRIC_KEYS)
+# the direct rollout up to this batch size: its writes land in rows T apart in the [B, T] buffers, which
+# at B = 1024 (3U2O, 60 steps) measured 1.25-2x faster than TorchRL's rollout, at B = 16384 (20 steps)
+# 1.4x slower (the step's strided writes no longer fit the caches); the crossover is not measured
+DIRECT_ROLLOUT_MAX_BATCH = 2048
 
 
 def leaves(td: TensorDictBase) -> dict[Key, torch.Tensor]:
@@ -41,22 +62,72 @@ def build(template: TensorDictBase, leaves: dict[Key, torch.Tensor], batch: tupl
     return TensorDict._new_unsafe(out, batch_size=torch.Size(dims), device=template.device)
 
 
+HUGE_PAGE = 2 << 20
+#: buffers from this size on are given huge pages: glibc's largest mmap threshold (64-bit), above which
+#: ``malloc`` maps every block afresh and a rollout's result is faulted in 4 KB pages each time; below it,
+#: freed results are handed to the next rollout without faults (huge pages measured no faster there)
+HUGE_PAGE_MIN_BYTES = 32 << 20
+_THP_MODE = Path("/sys/kernel/mm/transparent_hugepage/enabled")
+_huge_pages: bool | None = None
+
+
+def huge_pages_usable() -> bool:
+    """Whether anonymous memory can be advised into transparent huge pages (Linux, THP in madvise or always
+    mode; read once)."""
+    global _huge_pages
+    if _huge_pages is None:
+        try:
+            mode = _THP_MODE.read_text()
+        except OSError:
+            mode = ""
+        _huge_pages = (hasattr(mmap, "MADV_HUGEPAGE") and hasattr(mmap, "MAP_PRIVATE")
+                       and ("[madvise]" in mode or "[always]" in mode))
+    return _huge_pages
+
+
+def empty_huge(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``torch.empty(shape, dtype=dtype, device=device)``, in transparent huge pages where that is possible and
+    the tensor large enough to matter (:data:`HUGE_PAGE_MIN_BYTES`).
+
+    A rollout's result is written once into fresh memory (~135 MB at B = 1024, 3U2O, 100 steps): in 4 KB
+    pages that is ~24 k page faults per rollout; 2 MB pages cut them 50-fold (there 485 -> 540 k
+    env-steps/s). PyTorch's CPU allocator (``malloc``) has no way to ask for them (glibc's only through
+    ``GLIBC_TUNABLES`` at process start), hence one private anonymous mapping per tensor, advised
+    ``MADV_HUGEPAGE``, its data from a 2 MB boundary on (so up to 2 MB more is mapped), wrapped by
+    ``torch.frombuffer``, which keeps the mapping alive as long as a tensor uses its memory: it is unmapped
+    when the last one is freed. Otherwise an ordinary CPU tensor (views, copies, ``.to``, pickling,
+    ``torch.save``), except that its storage cannot be resized. Anywhere else (another device or OS, THP off,
+    the advice refused): ``torch.empty``.
+    """
+    numel = math.prod(shape)
+    nbytes = numel * dtype.itemsize
+    if device.type != "cpu" or nbytes < HUGE_PAGE_MIN_BYTES or not huge_pages_usable():
+        return torch.empty(shape, dtype=dtype, device=device)
+    try:
+        region = mmap.mmap(-1, nbytes + HUGE_PAGE, flags=mmap.MAP_PRIVATE)
+        region.madvise(mmap.MADV_HUGEPAGE)
+    except (OSError, ValueError):
+        return torch.empty(shape, dtype=dtype, device=device)
+    start = torch.frombuffer(region, dtype=torch.uint8, count=1).data_ptr()
+    return torch.frombuffer(region, dtype=dtype, count=numel, offset=-start % HUGE_PAGE).view(shape)
+
+
 class RolloutBuffers:
     """The ``[B, T, ...]`` tensors of a rollout's result for the environment's own keys: the root ones
     (those a reset returns) and the step's outputs under ``"next"``; ``root_views(t)`` / ``next_views(t)``
     are their time slices ``[:, t]`` (views: writing them writes the result).
 
-    Written in place, slice by slice, they are the result itself: the memory is written once. (Staging
-    time-major and transposing at the end makes each step's writes contiguous and the kernel twice as
-    fast, but the transposing copy into fresh memory costs as much again: measured no faster.)
+    Written in place, slice by slice, they are the result itself: the memory is written once, the large
+    buffers in huge pages (:func:`empty_huge`). (Staging time-major and transposing at the end makes
+    each step's writes contiguous and the compiled step ~1.7x faster, but the transposing copy costs as
+    much again: measured no faster, at twice the memory.)
     """
 
     def __init__(self, first: TensorDictBase, next_layout: dict[Key, tuple[torch.Size, torch.dtype]], T: int) -> None:
-        B, have = first.batch_size[0], leaves(first)
-        self.root = {key: torch.empty((B, T, *have[key].shape[1:]), dtype=have[key].dtype, device=first.device)
+        B, have, dev = first.batch_size[0], leaves(first), first.device
+        self.root = {key: empty_huge((B, T, *have[key].shape[1:]), have[key].dtype, dev)
                      for key in next_layout if key in have}
-        self.next = {key: torch.empty((B, T, *shape), dtype=dtype, device=first.device)
-                     for key, (shape, dtype) in next_layout.items()}
+        self.next = {key: empty_huge((B, T, *shape), dtype, dev) for key, (shape, dtype) in next_layout.items()}
 
     def root_views(self, t: int) -> dict[Key, torch.Tensor]:
         return {key: buf[:, t] for key, buf in self.root.items()}
@@ -113,3 +184,156 @@ def split_root(td: TensorDictBase, views: dict[Key, torch.Tensor], keys: list[Ke
         return None
     return own
 
+
+
+class DirectRollout:
+    """``SwarmAvoidanceEnv.rollout`` with auto-reset and no early stop: each step written by the environment
+    into the result's :class:`RolloutBuffers`, its finished environments' new episodes into their rows of the
+    next root. Any structure the buffers do not hold continues with TorchRL's loop (:meth:`generic_rest`)."""
+
+    def __init__(self, env: SwarmAvoidanceEnv) -> None:
+        self.env = env
+
+    @staticmethod
+    def applies(env: SwarmAvoidanceEnv, args: dict[str, Any]) -> bool:
+        """Whether ``env.rollout(**args)`` (``EnvBase.rollout``'s arguments) takes the direct rollout: auto-reset
+        and no early stop, nothing else asked of it (no callback, ``actions``, ``out``, casting or storing
+        device, ``set_truncated``; ``tensordict`` None or a plain ``TensorDict`` of the env's batch)."""
+        td = args["tensordict"]
+        return (args["auto_reset"] and args["break_when_any_done"] is False and not args["break_when_all_done"]
+                and all(args[key] is None for key in ("callback", "actions", "out", "storing_device"))
+                and not args["auto_cast_to_device"] and not args["set_truncated"] and args["max_steps"] >= 1
+                and not env._has_dynamic_specs and env.batch_size[0] <= DIRECT_ROLLOUT_MAX_BATCH
+                and (td is None or (type(td) is TensorDict and td.batch_size == env.batch_size))
+                and env._direct_steps_apply())
+
+    def run(self, T: int, policy: Policy, first: TensorDictBase, contiguous: bool) -> TensorDictBase:
+        """The rollout of ``T`` steps from the reset tensordict ``first``, written into ``[B, T]`` buffers."""
+        env = self.env
+        if type(first) is not TensorDict or first.device != env.device:
+            return self.generic_rest([], first, policy, T, contiguous, called=False)
+        buffers = RolloutBuffers(first, self._layout(), T)
+        views = buffers.root_views(0)
+        for key, view in views.items():
+            view.copy_(first.get(key))
+        template = first
+        own = PolicyKeys()
+        carried = {key: val for key, val in leaves(first).items() if key not in views}
+        for t in range(T):
+            root = build(template, {**views, **carried})
+            root.update(policy(root))  # as TorchRL's loop: the policy may return another tensordict
+            mine = split_root(root, views, None if t == 0 else list(own.carried))
+            if mine is None:  # a structure the buffers do not hold: TorchRL's loop from here
+                return self.generic_rest(self._steps_so_far(buffers, own, template, t), root, policy, T - t,
+                                         contiguous, called=True)
+            template = root if t == 0 else template
+            own.record(mine)
+            after = None if t == T - 1 else buffers.root_views(t + 1)
+            self._step_into(env._action(root), buffers.next_views(t), after)
+            if after is not None:
+                views, carried = after, self._reset_into(template, after, own)
+                if isinstance(carried, TensorDictBase):  # a full reset gave an unusual structure
+                    return self.generic_rest(self._steps_so_far(buffers, own, template, t + 1), carried, policy,
+                                             T - t - 1, contiguous, called=False)
+        env._metric = {key: val.clone() for key, val in env._metric.items()}  # not views of the result
+        B = env.batch_size[0]
+        result = build(template, {**buffers.root, **own.stacked()}, batch=(B, T))
+        nxt = build(self._next_td(buffers.next_views(0)), buffers.next, batch=(B, T))
+        result._set_str("next", nxt, validated=True, inplace=False)
+        result.refine_names(..., "time")  # as TorchRL's rollout names its result
+        return result
+
+    def _layout(self) -> dict[Key, tuple[torch.Size, torch.dtype]]:
+        """Shape (after the batch dimension) and dtype of each output of a step, in :data:`STEP_KEYS` order."""
+        env = self.env
+        n, V = env.n_uavs, env.n_objects
+        flag = (torch.Size((1,)), torch.bool)
+        shapes = [(torch.Size((n, V, 4, 2)), torch.float32), (torch.Size((n, V)), torch.bool),
+                  (torch.Size((env.state_dim,)), torch.float32), flag, flag, flag,
+                  (torch.Size((n, 1)), torch.float32), (torch.Size((n, 1)), torch.float32)]
+        shapes += [(val.shape[1:], val.dtype) for val in (env._metric[key] for key in METRIC_KEYS)]
+        return dict(zip(STEP_KEYS, shapes))
+
+    def _next_td(self, views: dict[Key, torch.Tensor]) -> TensorDict:
+        """The ``"next"`` tensordict of a step from its outputs ``views`` (keyed as :data:`STEP_KEYS`)."""
+        agents = {key: views[("agents", key)] for key in ("observation", "visible", "individual_reward", "reward")}
+        return self.env._pack(agents, {key: views[(key,)] for key in ("state", "done", "terminated", "truncated")},
+                              {key: views[("metrics", key)] for key in METRIC_KEYS})
+
+    def _step_into(self, action: torch.Tensor, nxt: dict[Key, torch.Tensor], after: dict[Key, torch.Tensor] | None
+                   ) -> None:
+        """One step, its outputs written into ``nxt`` and (but the reward) ``after``, the next root's
+        views; the running metrics then are those views."""
+        env = self.env
+        if env._native is not None:
+            env._check_finite(action)
+            env._native.step_into(action.view(env._agents_bs), env._metric, [nxt[key] for key in STEP_KEYS],
+                                  None if after is None else [after.get(key) for key in STEP_KEYS])
+        else:
+            out = env._advance(action, None)
+            for key, val in zip(STEP_KEYS, [out[name] for name in OUTPUT_KEYS] + [env._metric[k] for k in METRIC_KEYS]):
+                nxt[key].copy_(val)
+                if after is not None and key in after:
+                    after[key].copy_(val)
+        env._metric = {key: (nxt if after is None else after)[("metrics", key)] for key in METRIC_KEYS}
+
+    def _reset_into(self, template: TensorDict, after: dict[Key, torch.Tensor], own: PolicyKeys
+                    ) -> dict[Key, torch.Tensor] | TensorDictBase:
+        """New episodes for the environments the step finished, written into their rows of the next root's
+        views ``after``; the policy's keys to carry into that root (or, where a full reset returned a
+        structure the buffers do not hold, that next root)."""
+        env = self.env
+        done = after[("done",)]
+        if not bool(done.any()):
+            return own.carried
+        if bool(done.all()):  # a full reset (every environment at once, at B = 1 every time): TorchRL's path
+            root = env.maybe_reset(build(template, {**after, **own.carried}))
+            carried = split_root(root, after, list(own.carried)) if type(root) is TensorDict else None
+            if carried is None:
+                return root
+            own.carried = carried
+            return carried
+        idx = done.view(-1).nonzero().squeeze(-1)
+        env._begin_episodes(idx, in_place=True)
+        rows = (after[("agents", "observation")], after[("agents", "visible")], after[("state",)])
+        if env._native is not None:
+            env._native.observe_into(env._metric["steps"], idx, list(rows))
+        else:
+            for out, val in zip(rows, env._observe_rows(idx, env._metric["steps"])):
+                out.index_copy_(0, idx, val)
+        cleared = [after[key] for key in (("done",), ("terminated",), ("truncated",), ("agents", "individual_reward"))]
+        if env._native is not None:  # what a reset returns there
+            env._native.fill_columns(cleared, [0.0] * len(cleared), idx, 0)
+        else:
+            for val in cleared:
+                val.index_fill_(0, idx, 0)
+        own.zero_rows(idx)
+        return own.carried
+
+    def _steps_so_far(self, buffers: RolloutBuffers, own: PolicyKeys, template: TensorDict, t: int
+                      ) -> list[TensorDictBase]:
+        """The first ``t`` steps as the tensordicts TorchRL's loop keeps (copies, as a lazy stack of views
+        would keep the whole buffers alive)."""
+        steps = []
+        for s in range(t):
+            td = build(template, {**buffers.root_views(s), **own.steps[s]})
+            td._set_str("next", self._next_td(buffers.next_views(s)), validated=True, inplace=False)
+            steps.append(td.clone())
+        return steps
+
+    def generic_rest(self, steps: list[TensorDictBase], root: TensorDictBase, policy: Policy, remaining: int,
+                     contiguous: bool, called: bool) -> TensorDictBase:
+        """TorchRL's ``_rollout_nonstop`` and stacking, by hand from a running root on (``called``: the
+        policy already ran on it), for structures the direct rollout does not hold."""
+        env = self.env
+        for i in range(remaining):
+            if i or not called:
+                root.update(policy(root))
+            if i == remaining - 1:
+                steps.append(env.step(root))
+            else:
+                td, root = env.step_and_maybe_reset(root)
+                steps.append(td)
+        result = torch.stack(steps, 1) if contiguous else LazyStackedTensorDict.maybe_dense_stack(steps, 1)
+        result.refine_names(..., "time")
+        return result

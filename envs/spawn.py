@@ -7,13 +7,16 @@ costs about as much as a single one. Same seed → same sequence of episodes.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from .rules import TaskRules
 from .scenario import ScenarioTensors, sample_scenarios
 from .workspace import Workspace
+
+if TYPE_CHECKING:
+    from .native import NativeKernel
 
 _TWO_PI = 2 * math.pi
 
@@ -27,6 +30,9 @@ class Spawner:
         self.scenario_kwargs = scenario_kwargs
         self.pool: dict[str, torch.Tensor] | None = None
         self.pool_next = 0
+        # the compiled backend's kernel, whose put_columns / fill_columns write a new episode's columns
+        # in one call (the same values as index_copy_ / index_fill_)
+        self.native: NativeKernel | None = None
 
     def discard_pool(self) -> None:
         """Forget the scenarios drawn ahead, so that what follows depends only on the generator's state."""
@@ -67,16 +73,22 @@ class Spawner:
         """Start new episodes in the environments ``idx`` (a slice or an index tensor) from tables ``t``.
 
         An index tensor writes with ``index_copy_`` / ``index_fill_`` along the batch dimension
-        (the same values as indexed assignment, several times faster on small tables)."""
+        (the same values as indexed assignment, several times faster on small tables), or with the
+        compiled backend all tables in one call."""
         if isinstance(idx, slice):
             for buf, val in self._tables(t):
                 buf[..., idx] = val
             for buf, val in self._fills():
                 buf[..., idx] = val
             return
-        for buf, val in self._tables(t):
+        tables, fills = self._tables(t), self._fills()
+        if self.native is not None:
+            self.native.put_columns([buf for buf, _ in tables], [val for _, val in tables], idx, -1)
+            self.native.fill_columns([buf for buf, _ in fills], [val for _, val in fills], idx, -1)
+            return
+        for buf, val in tables:
             buf.index_copy_(buf.dim() - 1, idx, val)
-        for buf, val in self._fills():
+        for buf, val in fills:
             buf.index_fill_(buf.dim() - 1, idx, val)
 
     def _tables(self, t: dict[str, torch.Tensor]) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:

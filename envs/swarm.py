@@ -23,33 +23,23 @@ from typing import Callable, Iterable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict import LazyStackedTensorDict
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import _make_compatible_policy
 
 from ._scalar import ScalarKernel
 from .kernel import BatchedKernel
-from .native import OUTPUT_KEYS, NativeKernel
+from .native import NativeKernel
 from .partial import ResetObserver, merge_reset_rows, put_reset_rows, rows_mergeable
 from .physics import wrap_angle
 from .render import render_scene
-from .rollout import Key, PolicyKeys, RolloutBuffers, build, leaves, split_root
+from .rollout import DirectRollout
 from .rules import TaskRules
 from .spawn import Spawner
-from .specs import METRIC_KEYS, check_arguments, make_specs, zero_metrics
+from .specs import check_arguments, make_specs, zero_metrics
 from .state import StateAccess
 from .workspace import Workspace
 
-
-#: the keys of the compiled step's outputs, in its order (the outputs, then the new metrics)
-STEP_KEYS: tuple[Key, ...] = tuple(
-    ("agents", key) if key in ("observation", "visible", "individual_reward", "reward") else (key,) for key in OUTPUT_KEYS
-) + tuple(("metrics", key) for key in METRIC_KEYS)
 _MIN_DISTANCES = ("min_dist_u2u", "min_dist_u2o")
-# the direct rollout up to this batch size: its writes land in rows T apart in the [B, T] buffers, which
-# at B = 1024 (3U2O, 60 steps) measured 1.25-2x faster than TorchRL's rollout, at B = 16384 (20 steps)
-# 1.4x slower (the step's strided writes no longer fit the caches); the crossover is not measured
-DIRECT_ROLLOUT_MAX_BATCH = 2048
 
 
 def _rule(name: str) -> property:
@@ -170,6 +160,7 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         self.use_scalar_step = B == 1 and self.device.type == "cpu" and backend == "torch"
         self._rng = torch.Generator(device=self.device)
         self._spawn = Spawner(self.rules, self._ws, self._rng, self.device, self.scenario_kwargs)
+        self._spawn.native = self._native
         self._reset_observer = ResetObserver(self.rules, self._ws, self.device)
         self._set_seed(seed)
         # running metrics (a plain dict, so updating them costs no Module attribute logic):
@@ -302,29 +293,18 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         set_state: bool | None = None,
     ) -> TensorDictBase:
         """TorchRL's ``EnvBase.rollout``. With auto-reset and no early stop (``auto_reset=True,
-        break_when_any_done=False``), and nothing else asked of it (no callback, ``actions``, ``out``,
-        casting or storing device, ``set_truncated``; ``tensordict`` None or a plain ``TensorDict``), each
-        step is written straight into the result's ``[B, T]`` buffers (:mod:`code_torchrl.envs.rollout`):
-        the same tensordict, tensor for tensor, without a per-step copy and the stacking at the end.
-        Everything else is TorchRL's rollout."""
-        direct = (auto_reset and break_when_any_done is False and not break_when_all_done and callback is None
-                  and actions is None and not auto_cast_to_device and not set_truncated and out is None
-                  and storing_device is None and max_steps >= 1 and not self._has_dynamic_specs
-                  and self.batch_size[0] <= DIRECT_ROLLOUT_MAX_BATCH
-                  and (tensordict is None or (type(tensordict) is TensorDict and tensordict.batch_size == self.batch_size))
-                  and self._direct_steps_apply())
-        if not direct:
-            return super().rollout(
-                max_steps, policy, callback, actions=actions, auto_reset=auto_reset,
-                auto_cast_to_device=auto_cast_to_device, break_when_any_done=break_when_any_done,
-                break_when_all_done=break_when_all_done, return_contiguous=return_contiguous, tensordict=tensordict,
-                set_truncated=set_truncated, out=out, trust_policy=trust_policy, storing_device=storing_device,
-                set_state=set_state)
+        break_when_any_done=False``) and nothing else asked of it (:meth:`DirectRollout.applies
+        <code_torchrl.envs.rollout.DirectRollout.applies>`), each step is written straight into the result's
+        ``[B, T]`` buffers (:mod:`code_torchrl.envs.rollout`): the same tensordict, tensor for tensor, without
+        a per-step copy and the stacking at the end."""
+        args = {key: val for key, val in locals().items() if key not in ("self", "__class__")}
+        if not DirectRollout.applies(self, args):
+            return super().rollout(**args)
         # the policy as TorchRL's rollout prepares it (a random one where none is given)
         policy = self.rand_action if policy is None else _make_compatible_policy(
             policy, self.observation_spec, env=self, fast_wrap=True, trust_policy=trust_policy)
-        return self._direct_rollout(max_steps, policy, self.reset(tensordict, set_state=set_state),
-                                    True if return_contiguous is None else bool(return_contiguous))
+        return DirectRollout(self).run(max_steps, policy, self.reset(tensordict, set_state=set_state),
+                                       True if return_contiguous is None else bool(return_contiguous))
 
     def _direct_steps_apply(self) -> bool:
         """Whether the direct step-and-reset (and rollout) gives TorchRL's result: no hooks, recorded
@@ -332,129 +312,6 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         return (self._post_step_mdp_hooks is None and not self.record_trajectories
                 and self.__dict__.get("_compiled_step_and_maybe_reset", None) is None
                 and not self.__dict__.get("_torchrl_native_autoreset", False) and self.reset_keys == ["_reset"])
-
-    def _direct_rollout(self, T: int, policy: Callable[[TensorDictBase], TensorDictBase], first: TensorDictBase,
-                        contiguous: bool) -> TensorDictBase:
-        """The rollout of :meth:`rollout` from the reset tensordict ``first``, written into [B, T] buffers."""
-        if type(first) is not TensorDict or first.device != self.device:
-            return self._generic_rest([], first, policy, T, contiguous, called=False)
-        buffers = RolloutBuffers(first, self._next_layout(), T)
-        views = buffers.root_views(0)
-        for key, view in views.items():
-            view.copy_(first.get(key))
-        template = first
-        own = PolicyKeys()
-        carried = {key: val for key, val in leaves(first).items() if key not in views}
-        for t in range(T):
-            root = build(template, {**views, **carried})
-            root.update(policy(root))  # as TorchRL's loop: the policy may return another tensordict
-            mine = split_root(root, views, None if t == 0 else list(own.carried))
-            if mine is None:  # a structure the buffers do not hold: TorchRL's loop from here
-                return self._generic_rest(self._steps_so_far(buffers, own, template, t), root, policy, T - t,
-                                          contiguous, called=True)
-            template = root if t == 0 else template
-            own.record(mine)
-            after = None if t == T - 1 else buffers.root_views(t + 1)
-            self._step_into(self._action(root), buffers.next_views(t), after)
-            if after is not None:
-                views, carried = after, self._reset_into(template, after, own)
-                if isinstance(carried, TensorDictBase):  # a full reset gave an unusual structure
-                    return self._generic_rest(self._steps_so_far(buffers, own, template, t + 1), carried, policy,
-                                              T - t - 1, contiguous, called=False)
-        self._metric = {key: val.clone() for key, val in self._metric.items()}  # not views of the result
-        result = build(template, {**buffers.root, **own.stacked()}, batch=(self.batch_size[0], T))
-        nxt = build(self._next_td(buffers.next_views(0)), buffers.next, batch=(self.batch_size[0], T))
-        result._set_str("next", nxt, validated=True, inplace=False)
-        result.refine_names(..., "time")  # as TorchRL's rollout names its result
-        return result
-
-    def _next_layout(self) -> dict[Key, tuple[torch.Size, torch.dtype]]:
-        """Shape (after the batch dimension) and dtype of each output of a step, in :data:`STEP_KEYS` order."""
-        n, V = self.n_uavs, self.n_objects
-        flag = (torch.Size((1,)), torch.bool)
-        shapes = [(torch.Size((n, V, 4, 2)), torch.float32), (torch.Size((n, V)), torch.bool),
-                  (torch.Size((self.state_dim,)), torch.float32), flag, flag, flag,
-                  (torch.Size((n, 1)), torch.float32), (torch.Size((n, 1)), torch.float32)]
-        shapes += [(val.shape[1:], val.dtype) for val in (self._metric[key] for key in METRIC_KEYS)]
-        return dict(zip(STEP_KEYS, shapes))
-
-    def _next_td(self, views: dict[Key, torch.Tensor]) -> TensorDict:
-        """The ``"next"`` tensordict of a step from its outputs ``views`` (keyed as :data:`STEP_KEYS`)."""
-        agents = {key: views[("agents", key)] for key in ("observation", "visible", "individual_reward", "reward")}
-        return self._pack(agents, {key: views[(key,)] for key in ("state", "done", "terminated", "truncated")},
-                          {key: views[("metrics", key)] for key in METRIC_KEYS})
-
-    def _step_into(self, action: torch.Tensor, nxt: dict[Key, torch.Tensor], after: dict[Key, torch.Tensor] | None
-                   ) -> None:
-        """One step, its outputs written into ``nxt`` and (but the reward) ``after``, the next root's
-        views; the running metrics then are those views."""
-        if self._native is not None:
-            self._check_finite(action)
-            self._native.step_into(action.view(self._agents_bs), self._metric, [nxt[key] for key in STEP_KEYS],
-                                   None if after is None else [after.get(key) for key in STEP_KEYS])
-        else:
-            out = self._advance(action, None)
-            for key, val in zip(STEP_KEYS, [out[name] for name in OUTPUT_KEYS] + [self._metric[k] for k in METRIC_KEYS]):
-                nxt[key].copy_(val)
-                if after is not None and key in after:
-                    after[key].copy_(val)
-        self._metric = {key: (nxt if after is None else after)[("metrics", key)] for key in METRIC_KEYS}
-
-    def _reset_into(self, template: TensorDict, after: dict[Key, torch.Tensor], own: PolicyKeys
-                    ) -> dict[Key, torch.Tensor] | TensorDictBase:
-        """New episodes for the environments the step finished, written into their rows of the next root's
-        views ``after``; the policy's keys to carry into that root (or, where a full reset returned a
-        structure the buffers do not hold, that next root)."""
-        done = after[("done",)]
-        if not bool(done.any()):
-            return own.carried
-        if bool(done.all()):  # a full reset (every environment at once, at B = 1 every time): TorchRL's path
-            root = self.maybe_reset(build(template, {**after, **own.carried}))
-            carried = split_root(root, after, list(own.carried)) if type(root) is TensorDict else None
-            if carried is None:
-                return root
-            own.carried = carried
-            return carried
-        idx = done.view(-1).nonzero().squeeze(-1)
-        self._begin_episodes(idx, in_place=True)
-        rows = (after[("agents", "observation")], after[("agents", "visible")], after[("state",)])
-        if self._native is not None:
-            self._native.observe_into(self._metric["steps"], idx, list(rows))
-        else:
-            for out, val in zip(rows, self._observe_rows(idx, self._metric["steps"])):
-                out.index_copy_(0, idx, val)
-        for key in (("done",), ("terminated",), ("truncated",), ("agents", "individual_reward")):
-            after[key].index_fill_(0, idx, 0)  # what a reset returns there
-        own.zero_rows(idx)
-        return own.carried
-
-    def _steps_so_far(self, buffers: RolloutBuffers, own: PolicyKeys, template: TensorDict, t: int
-                      ) -> list[TensorDictBase]:
-        """The first ``t`` steps as the tensordicts TorchRL's loop keeps (copies, as a lazy stack of views
-        would keep the whole buffers alive)."""
-        steps = []
-        for s in range(t):
-            td = build(template, {**buffers.root_views(s), **own.steps[s]})
-            td._set_str("next", self._next_td(buffers.next_views(s)), validated=True, inplace=False)
-            steps.append(td.clone())
-        return steps
-
-    def _generic_rest(self, steps: list[TensorDictBase], root: TensorDictBase,
-                      policy: Callable[[TensorDictBase], TensorDictBase], remaining: int, contiguous: bool,
-                      called: bool) -> TensorDictBase:
-        """TorchRL's ``_rollout_nonstop`` and stacking, by hand from a running root on (``called``: the
-        policy already ran on it), for structures the direct rollout does not hold."""
-        for i in range(remaining):
-            if i or not called:
-                root.update(policy(root))
-            if i == remaining - 1:
-                steps.append(self.step(root))
-            else:
-                td, root = self.step_and_maybe_reset(root)
-                steps.append(td)
-        result = torch.stack(steps, 1) if contiguous else LazyStackedTensorDict.maybe_dense_stack(steps, 1)
-        result.refine_names(..., "time")
-        return result
 
     def _reset_rows_template(self) -> TensorDict:
         """The structure of :meth:`_start_episodes`'s output (no rows), to check a root tensordict against."""
@@ -484,6 +341,12 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         tensors, or ``in_place`` in the current ones: the direct rollout's buffers, which nothing has read yet)."""
         t = self._spawn.draw_some(idx.numel())
         self._spawn.write(t, idx)
+        if in_place and self._native is not None:
+            restart = [key for key in self._metric if key not in _MIN_DISTANCES]
+            self._native.put_columns([self._metric[key] for key in _MIN_DISTANCES], [t[key] for key in _MIN_DISTANCES],
+                                     idx, 0)
+            self._native.fill_columns([self._metric[key] for key in restart], [0.0] * len(restart), idx, 0)
+            return
         if in_place:
             for key, val in self._metric.items():
                 val.index_copy_(0, idx, t[key]) if key in _MIN_DISTANCES else val.index_fill_(0, idx, 0)

@@ -2,12 +2,20 @@
 TorchRL's generic ``EnvBase.rollout``: the same tensordict, tensor for tensor, and the same environment after it."""
 from __future__ import annotations
 
+import gc
+import os
+import pickle
+from pathlib import Path
+
 import pytest
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
 from code_torchrl.envs import SwarmAvoidanceEnv
+from code_torchrl.envs import rollout
+from code_torchrl.envs.native import NativeKernel
+from code_torchrl.envs.rollout import DirectRollout
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -58,7 +66,7 @@ def _pair(backend: str, B: int, scenario: str, seed: int = 4) -> tuple[SwarmAvoi
 def test_direct_rollout_equals_torchrls(backend, scenario, B, policy_kind, request, monkeypatch):
     if backend == "native":
         request.getfixturevalue("native_toolchain")
-    monkeypatch.setattr(SwarmAvoidanceEnv, "_generic_rest", _refuse)  # the direct path all along
+    monkeypatch.setattr(DirectRollout, "generic_rest", _refuse)  # the direct path all along
     direct, generic = _pair(backend, B, scenario)
     n = SCENARIOS[scenario]["n_uavs"]
     for T in (45, 1, 7):  # episodes end and restart inside; the second rollout starts from a reset again
@@ -84,7 +92,7 @@ def test_direct_rollout_equals_torchrls(backend, scenario, B, policy_kind, reque
 @pytest.mark.parametrize("return_contiguous", [True, False, None])
 def test_direct_rollout_with_a_tensordict_passed_in(return_contiguous, monkeypatch):
     """A plain tensordict with a key of its own, passed as ``tensordict``; every ``return_contiguous``."""
-    monkeypatch.setattr(SwarmAvoidanceEnv, "_generic_rest", _refuse)
+    monkeypatch.setattr(DirectRollout, "generic_rest", _refuse)
     direct, generic = _pair("torch", 16, "3u2o", seed=9)
     outs = []
     for env in (direct, generic):
@@ -124,7 +132,93 @@ def _refuse(*args, **kwargs):
 
 def test_other_arguments_take_torchrls_rollout(monkeypatch):
     env = SwarmAvoidanceEnv(2, 1, batch_size=4, seed=0)
-    monkeypatch.setattr(SwarmAvoidanceEnv, "_direct_rollout", _refuse)
+    monkeypatch.setattr(DirectRollout, "run", _refuse)
     env.rollout(5, break_when_any_done=True)
     env.rollout(5, auto_reset=True, break_when_any_done=False, callback=lambda *a: None)
     env.rollout(5, auto_reset=True, break_when_any_done=False, set_truncated=True)
+
+
+def _resident_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+huge_pages = pytest.mark.skipif(not rollout.huge_pages_usable(), reason="no transparent huge pages here")
+
+
+@huge_pages
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bool, torch.int64])
+def test_huge_page_tensors_behave_like_ordinary_ones(dtype, tmp_path, monkeypatch):
+    monkeypatch.setattr(rollout, "HUGE_PAGE_MIN_BYTES", 4 << 20)
+    shape = (1024, 60, 3, 40)  # 7.4 MB as bool
+    t = rollout.empty_huge(shape, dtype, torch.device("cpu"))
+    assert not t.untyped_storage().resizable()  # the mapping, not malloc's memory
+    assert t.shape == shape and t.dtype == dtype and t.is_contiguous() and t.data_ptr() % rollout.HUGE_PAGE == 0
+    ref = (torch.arange(t.numel()) % 7).reshape(shape).to(dtype)
+    t.copy_(ref)
+    t[:, 3].fill_(1)
+    ref[:, 3] = 1
+    assert torch.equal(t, ref) and torch.equal(t.clone(), ref) and torch.equal(t[:, 5], ref[:, 5])
+    assert torch.equal(t.to(torch.float64), ref.to(torch.float64)) and t.to("cpu") is t
+    assert torch.equal(pickle.loads(pickle.dumps(t)), ref)
+    torch.save({"t": t, "view": t[:, 2]}, tmp_path / "t.pt")
+    loaded = torch.load(tmp_path / "t.pt")
+    assert torch.equal(loaded["t"], ref) and torch.equal(loaded["view"], ref[:, 2])
+    shared = rollout.empty_huge(shape, dtype, torch.device("cpu")).copy_(ref).share_memory_()
+    assert shared.is_shared() and torch.equal(shared, ref)
+    view = t[:, 1]
+    del t
+    gc.collect()
+    assert torch.equal(view, ref[:, 1])  # a view keeps the mapping alive
+
+
+def test_small_tensors_and_machines_without_huge_pages_get_torch_empty(monkeypatch):
+    cpu = torch.device("cpu")
+    assert rollout.empty_huge((64, 60, 1), torch.bool, cpu).untyped_storage().resizable()
+    monkeypatch.setattr(rollout, "_huge_pages", None)
+    monkeypatch.delattr(rollout.mmap, "MADV_HUGEPAGE", raising=False)  # an OS without the advice
+    assert not rollout.huge_pages_usable()
+    t = rollout.empty_huge((1024, 60, 3, 5, 4, 2), torch.float32, cpu)
+    assert t.untyped_storage().resizable() and t.shape == (1024, 60, 3, 5, 4, 2)
+    monkeypatch.setattr(rollout, "_huge_pages", None)
+    monkeypatch.setattr(rollout, "_THP_MODE", Path("/nonexistent/transparent_hugepage/enabled"))
+    assert not rollout.huge_pages_usable()
+
+
+@huge_pages
+def test_memory_of_a_rollout_returns_when_the_result_is_dropped(monkeypatch):
+    monkeypatch.setattr(DirectRollout, "generic_rest", _refuse)
+    monkeypatch.setattr(rollout, "HUGE_PAGE_MIN_BYTES", 4 << 20)
+    env = SwarmAvoidanceEnv(3, 2, batch_size=512, seed=0)
+    env.rollout(3, auto_reset=True, break_when_any_done=False)
+    gc.collect()
+    before = _resident_bytes()
+    result = env.rollout(40, auto_reset=True, break_when_any_done=False)
+    large = sum(val.numel() * val.element_size() for val in result.values(True, True)
+                if val.numel() * val.element_size() >= rollout.HUGE_PAGE_MIN_BYTES)
+    assert large > 15e6  # the two observation buffers, 9.8 MB each
+    held = _resident_bytes()
+    assert held - before > 0.9 * large
+    del result
+    gc.collect()
+    assert held - _resident_bytes() > 0.9 * large
+
+
+@pytest.mark.usefixtures("native_toolchain")
+@pytest.mark.parametrize("B", [5, 64])
+def test_compiled_column_writes_equal_index_copy(B, monkeypatch):
+    """New episodes' columns written by the compiled put_columns / fill_columns: the same rollouts (direct,
+    and TorchRL's through step_and_maybe_reset) as with index_copy_ / index_fill_."""
+    outs = []
+    for compiled in (True, False):
+        if not compiled:
+            monkeypatch.setattr(NativeKernel, "put_columns", staticmethod(
+                lambda dsts, srcs, idx, dim: [d.index_copy_(dim % d.dim(), idx, s) for d, s in zip(dsts, srcs)]))
+            monkeypatch.setattr(NativeKernel, "fill_columns", staticmethod(
+                lambda dsts, values, idx, dim: [d.index_fill_(dim % d.dim(), idx, v) for d, v in zip(dsts, values)]))
+        env = SwarmAvoidanceEnv(batch_size=B, seed=3, backend="native", **SCENARIOS["3u2o"])
+        outs.append((env.rollout(45, _policy(3, 0, True), auto_reset=True, break_when_any_done=False),
+                     EnvBase.rollout(env, 45, _policy(3, 1, True), auto_reset=True, break_when_any_done=False),
+                     env.observe()))
+    for a, b in zip(*outs):
+        assert_same(a, b)

@@ -38,8 +38,14 @@ def imports(name: str, path: Path, known: set[str]) -> list[tuple[str, bool]]:
     tree = ast.parse(path.read_text())
     nested = {id(node) for fn in ast.walk(tree) if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef))
               for node in ast.walk(fn)}
+    # imports under `if TYPE_CHECKING:` never run (type hints only): not edges of the graph
+    hints_only = {id(node) for block in ast.walk(tree) if isinstance(block, ast.If)
+                  and isinstance(block.test, ast.Name) and block.test.id == "TYPE_CHECKING"
+                  for stmt in block.body for node in ast.walk(stmt)}
     out = []
     for node in ast.walk(tree):
+        if id(node) in hints_only:
+            continue
         if isinstance(node, ast.Import):
             targets = [alias.name for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
