@@ -55,6 +55,27 @@ def check_native(rules: TaskRules, device: torch.device) -> None:
                          "allowed with it: ave | min (registered reward modes run with backend='torch')")
 
 
+def put_columns(native: NativeKernel | None, dsts: list[torch.Tensor], srcs: list[torch.Tensor], idx: torch.Tensor,
+                dim: int) -> None:
+    """``dst.index_copy_(dim, idx, src)`` for each pair: in one call of the compiled kernel where there is one
+    (:meth:`NativeKernel.put_columns`), else one by one (the same values)."""
+    if native is not None:
+        native.put_columns(dsts, srcs, idx, dim)
+        return
+    for dst, src in zip(dsts, srcs):
+        dst.index_copy_(dim, idx, src)
+
+
+def fill_columns(native: NativeKernel | None, dsts: list[torch.Tensor], values: list[float], idx: torch.Tensor,
+                 dim: int) -> None:
+    """``dst.index_fill_(dim, idx, value)`` for each pair, as :func:`put_columns`."""
+    if native is not None:
+        native.fill_columns(dsts, values, idx, dim)
+        return
+    for dst, value in zip(dsts, values):
+        dst.index_fill_(dim, idx, value)
+
+
 class NativeKernel:
     """Steps and observes the environments held in ``ws`` by the rules ``rules``, compiled
     (the interface of :class:`~code_torchrl.envs.kernel.BatchedKernel`)."""

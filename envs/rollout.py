@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Callable
 import torch
 from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
 
-from .native import OUTPUT_KEYS
+from .native import OUTPUT_KEYS, fill_columns
 from .specs import METRIC_KEYS
 
 if TYPE_CHECKING:
@@ -302,11 +302,7 @@ class DirectRollout:
             for out, val in zip(rows, env._observe_rows(idx, env._metric["steps"])):
                 out.index_copy_(0, idx, val)
         cleared = [after[key] for key in (("done",), ("terminated",), ("truncated",), ("agents", "individual_reward"))]
-        if env._native is not None:  # what a reset returns there
-            env._native.fill_columns(cleared, [0.0] * len(cleared), idx, 0)
-        else:
-            for val in cleared:
-                val.index_fill_(0, idx, 0)
+        fill_columns(env._native, cleared, [0.0] * len(cleared), idx, 0)  # what a reset returns there
         own.zero_rows(idx)
         return own.carried
 

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from .rules import TaskRules
+from .native import fill_columns, put_columns
 from .scenario import ScenarioTensors, sample_scenarios
 from .workspace import Workspace
 
@@ -82,14 +83,8 @@ class Spawner:
                 buf[..., idx] = val
             return
         tables, fills = self._tables(t), self._fills()
-        if self.native is not None:
-            self.native.put_columns([buf for buf, _ in tables], [val for _, val in tables], idx, -1)
-            self.native.fill_columns([buf for buf, _ in fills], [val for _, val in fills], idx, -1)
-            return
-        for buf, val in tables:
-            buf.index_copy_(buf.dim() - 1, idx, val)
-        for buf, val in fills:
-            buf.index_fill_(buf.dim() - 1, idx, val)
+        put_columns(self.native, [buf for buf, _ in tables], [val for _, val in tables], idx, -1)
+        fill_columns(self.native, [buf for buf, _ in fills], [val for _, val in fills], idx, -1)
 
     def _tables(self, t: dict[str, torch.Tensor]) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
         """The batch-last tables a new episode takes from the drawn scenarios ``t``: (buffer, columns)."""

@@ -28,7 +28,7 @@ from torchrl.envs.utils import _make_compatible_policy
 
 from ._scalar import ScalarKernel
 from .kernel import BatchedKernel
-from .native import NativeKernel
+from .native import NativeKernel, fill_columns, put_columns
 from .partial import ResetObserver, merge_reset_rows, put_reset_rows, rows_mergeable
 from .physics import wrap_angle
 from .render import render_scene
@@ -341,15 +341,11 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         tensors, or ``in_place`` in the current ones: the direct rollout's buffers, which nothing has read yet)."""
         t = self._spawn.draw_some(idx.numel())
         self._spawn.write(t, idx)
-        if in_place and self._native is not None:
-            restart = [key for key in self._metric if key not in _MIN_DISTANCES]
-            self._native.put_columns([self._metric[key] for key in _MIN_DISTANCES], [t[key] for key in _MIN_DISTANCES],
-                                     idx, 0)
-            self._native.fill_columns([self._metric[key] for key in restart], [0.0] * len(restart), idx, 0)
-            return
         if in_place:
-            for key, val in self._metric.items():
-                val.index_copy_(0, idx, t[key]) if key in _MIN_DISTANCES else val.index_fill_(0, idx, 0)
+            restart = [key for key in self._metric if key not in _MIN_DISTANCES]
+            put_columns(self._native, [self._metric[key] for key in _MIN_DISTANCES], [t[key] for key in _MIN_DISTANCES],
+                        idx, 0)
+            fill_columns(self._native, [self._metric[key] for key in restart], [0.0] * len(restart), idx, 0)
             return
         self._metric = {key: (val.index_copy(0, idx, t[key]) if key in _MIN_DISTANCES else val.index_fill(0, idx, 0))
                         for key, val in self._metric.items()}
