@@ -32,6 +32,7 @@ KERNEL = None  # the backend's kernel class, and its step method for the direct 
 PARTS = [  # (label, owner, attribute); nested parts after their parents
     ("step into the buffers", rollout.DirectRollout, "_step_into"),
     ("  kernel step", KERNEL, "direct"),
+    ("staged steps into the result", rollout.RolloutBuffers, "flush"),
     ("new episodes (draw, write, observe into the next root)", rollout.DirectRollout, "_reset_into"),
     ("  scenario draws for the pool", spawn.Spawner, "draw_all"),
     ("  workspace writes", spawn.Spawner, "write"),

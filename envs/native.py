@@ -26,6 +26,7 @@ from .workspace import Workspace
 #: the step's outputs in the kernel's order (the new metrics follow, in ``METRIC_KEYS`` order)
 OUTPUT_KEYS = ("observation", "visible", "state", "done", "terminated", "truncated", "individual_reward", "reward")
 SOURCE = Path(__file__).with_name("native_kernel.cpp")
+NON_FINITE_ACTION = "SwarmAvoidanceEnv.step: action contains NaN or inf; allowed: finite values in [-1, 1]"
 _EXTENSION: ModuleType | None = None
 
 
@@ -76,6 +77,57 @@ def fill_columns(native: NativeKernel | None, dsts: list[torch.Tensor], values: 
         dst.index_fill_(dim, idx, value)
 
 
+def pack_rows(native: NativeKernel | None, srcs: list[torch.Tensor], idx: torch.Tensor) -> torch.Tensor:
+    """The rows ``idx`` of the sources ([B, ...]), packed: ``[k, W]`` bytes, row ``c`` holding environment
+    ``idx[c]``'s row of every source in turn (:func:`unpack_rows` reads them back); one compiled call where
+    there is one."""
+    if native is not None:
+        return native.pack_rows(srcs, idx)
+    k = idx.numel()
+    return torch.cat([src.index_select(0, idx).reshape(k, -1).view(torch.uint8) for src in srcs], 1)
+
+
+def unpack_rows(packed: torch.Tensor, like: list[torch.Tensor]) -> list[torch.Tensor]:
+    """The sources' rows from :func:`pack_rows`'s ``packed``, shaped and typed as the tensors ``like`` ([B, ...])."""
+    out, start = [], 0
+    for ref in like:
+        width = ref[0].numel() * ref.element_size()
+        rows = packed[:, start:start + width].clone(memory_format=torch.contiguous_format).view(ref.dtype)
+        out.append(rows.view(packed.shape[0], *ref.shape[1:]))
+        start += width
+    return out
+
+
+def put_steps(native: NativeKernel | None, dsts: list[torch.Tensor], srcs: list[torch.Tensor], t0: int,
+              also: list[torch.Tensor | None] | None = None, also_t0: int = 0,
+              kept: list[tuple[int, torch.Tensor, torch.Tensor]] = (), kept_keys: list[bool] | None = None) -> None:
+    """``dst[:, t0:t0 + K] = src.transpose(0, 1)`` for each pair, and where ``also`` names a tensor the
+    same into its steps from ``also_t0`` on (as many as it holds): ``src`` [K, B, ...] (K steps written
+    time-major), the destinations [B, T, ...] (a rollout's result). Then each ``kept`` entry ``(step, idx,
+    packed)`` (rows from :func:`pack_rows` of the keys marked in ``kept_keys``) is put
+    back into the rows ``idx`` of ``dst[:, step]``. In one call of the compiled kernel where there is one
+    (:meth:`NativeKernel.put_steps`), else with ``copy_`` and ``index_copy_`` (the same values)."""
+    if native is not None:
+        widths = [src[0, 0].numel() * src.element_size() for src in srcs]
+        offsets, at = [], 0
+        for width, marked in zip(widths, kept_keys or [False] * len(srcs)):
+            offsets.append(at if marked else -1)
+            at += width if marked else 0
+        native.put_steps(dsts, srcs, t0, also or [], also_t0, [e[0] for e in kept], [e[1] for e in kept],
+                         [e[2] for e in kept], offsets if kept else [])
+        return
+    for i, (dst, src) in enumerate(zip(dsts, srcs)):
+        dst[:, t0:t0 + src.shape[0]].copy_(src.transpose(0, 1))
+        other = None if also is None else also[i]
+        if other is not None:
+            count = max(0, min(src.shape[0], other.shape[1] - also_t0))
+            other[:, also_t0:also_t0 + count].copy_(src[:count].transpose(0, 1))
+    marked = [dst for dst, mark in zip(dsts, kept_keys or []) if mark]
+    for step, idx, packed in kept:
+        for dst, rows in zip(marked, unpack_rows(packed, [dst[:, step] for dst in marked])):
+            dst[:, step].index_copy_(0, idx, rows)
+
+
 class NativeKernel:
     """Steps and observes the environments held in ``ws`` by the rules ``rules``, compiled
     (the interface of :class:`~code_torchrl.envs.kernel.BatchedKernel`)."""
@@ -107,12 +159,17 @@ class NativeKernel:
         return outputs, dict(zip(METRIC_KEYS, out[8:]))
 
     def step_into(self, action: torch.Tensor, metric: dict[str, torch.Tensor], outs: list[torch.Tensor],
-                  also: list[torch.Tensor | None] | None = None) -> None:
+                  also: list[torch.Tensor | None] | None = None, finished: torch.Tensor | None = None) -> int:
         """:meth:`step` written into ``outs`` (the outputs, then the new metrics, in :meth:`step`'s order:
         ``OUTPUT_KEYS``) and, where ``also`` names a tensor, into that one too; [B, ...] tensors whose rows
-        are contiguous at any row stride (time slices of a rollout's [B, T, ...] buffers)."""
-        self._kernel.step_into(action.to(torch.float32).contiguous(), [metric[k] for k in METRIC_KEYS], outs,
-                               also or [])
+        are contiguous at any row stride (time slices of a rollout's [B, T, ...] buffers). Returns how many
+        environments the step finished, their indices in ``finished`` (int64 [B]) where given; a
+        ``ValueError``, with nothing changed, where an action is not finite."""
+        count = self._kernel.step_into(action.to(torch.float32).contiguous(), [metric[k] for k in METRIC_KEYS],
+                                       outs, also or [], finished)
+        if count < 0:
+            raise ValueError(NON_FINITE_ACTION)
+        return count
 
     def observe_into(self, steps: torch.Tensor, idx: torch.Tensor, outs: list[torch.Tensor]) -> None:
         """:meth:`observe` of the environments ``idx``, written into their rows of ``outs`` (observation,
@@ -124,6 +181,20 @@ class NativeKernel:
         """``dst.index_copy_(dim, idx, src)`` for each pair, in one call (a new episode's tables: some twenty
         small writes, each costing more in dispatch than in copying)."""
         load_extension().put_columns(dsts, srcs, idx, dim)
+
+    @staticmethod
+    def put_steps(dsts: list[torch.Tensor], srcs: list[torch.Tensor], t0: int, also: list[torch.Tensor | None],
+                  also_t0: int, kept_steps: list[int], kept_idx: list[torch.Tensor], kept_rows: list[torch.Tensor],
+                  kept_offsets: list[int]) -> None:
+        """:func:`put_steps`, each environment's K rows copied as one run (torch's strided copy loops once per
+        row: several times slower on the rollout's small rows), each source row read once for both
+        destinations, and the kept rows put back while the environment's run is in the cache."""
+        load_extension().put_steps(dsts, srcs, t0, also, also_t0, kept_steps, kept_idx, kept_rows, kept_offsets)
+
+    @staticmethod
+    def pack_rows(srcs: list[torch.Tensor], idx: torch.Tensor) -> torch.Tensor:
+        """:func:`pack_rows` in one call."""
+        return load_extension().pack_rows(srcs, idx)
 
     @staticmethod
     def fill_columns(dsts: list[torch.Tensor], values: list[float], idx: torch.Tensor, dim: int) -> None:

@@ -22,6 +22,9 @@
 #include <cstring>
 #include <limits>
 #include <vector>
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 
 namespace {
 
@@ -41,6 +44,19 @@ inline float remainder(float a, float b) {
   float mod = std::fmod(a, b);
   if (mod != 0.0f && ((b < 0.0f) != (mod < 0.0f))) mod += b;
   return mod;
+}
+
+// memcpy of one row, the common small sizes (a flag, a scalar, a UAV's values) as fixed-size copies: a
+// step copies some sixteen rows per environment, most of a few bytes, where a call of memcpy costs more
+// than the copy
+inline void copy_row(char* dst, const char* src, int64_t bytes) {
+  switch (bytes) {
+    case 1: *dst = *src; break;
+    case 4: std::memcpy(dst, src, 4); break;
+    case 8: std::memcpy(dst, src, 8); break;
+    case 12: std::memcpy(dst, src, 12); break;
+    default: std::memcpy(dst, src, bytes);
+  }
 }
 
 class Kernel {
@@ -83,7 +99,7 @@ class Kernel {
       outs.push_back(torch::empty(shape.first, torch::TensorOptions().dtype(shape.second)));
       dest.emplace_back(outs.back());
     }
-    step_into(action, metric, dest, {});
+    TORCH_CHECK(step_into(action, metric, dest, {}, c10::nullopt) >= 0, "native kernel: action contains NaN or inf");
     return outs;
   }
 
@@ -91,12 +107,23 @@ class Kernel {
   // where `also` names a tensor for an output, into that one as well. Each output and metric is
   // [B, ...] with contiguous rows at any row stride (a time slice [:, t] of a [B, T, ...] buffer), so
   // a rollout's step lands straight in its buffers: its "next" slice t and its root slice t + 1.
-  void step_into(const torch::Tensor& action, const std::vector<torch::Tensor>& metric,
-                 const std::vector<c10::optional<torch::Tensor>>& outs,
-                 const std::vector<c10::optional<torch::Tensor>>& also) {
+  // Returns the number of environments the step finished (done), their indices in `finished` where given
+  // (int64 [B], ascending); -1, with nothing changed, where an action is NaN or infinite.
+  int64_t step_into(const torch::Tensor& action, const std::vector<torch::Tensor>& metric,
+                    const std::vector<c10::optional<torch::Tensor>>& outs,
+                    const std::vector<c10::optional<torch::Tensor>>& also,
+                    const c10::optional<torch::Tensor>& finished) {
     const int64_t B = B_, n = r_.n, V = r_.n + r_.m;
     TORCH_CHECK(action.dtype() == torch::kFloat32 && action.is_contiguous() && action.numel() == B * n,
                 "native kernel: action must be a contiguous float32 [B, n]");
+    TORCH_CHECK(!finished.has_value() || (finished->dtype() == torch::kInt64 && finished->is_contiguous() &&
+                                          finished->numel() == B && finished->device().is_cpu()),
+                "native kernel: finished must be a contiguous int64 [B]");
+    {
+      const float* a = action.data_ptr<float>();
+      for (int64_t k = 0; k < B * n; ++k)
+        if (!std::isfinite(a[k])) return -1;
+    }
     const auto shapes = output_shapes();
     TORCH_CHECK(metric.size() == 8 && outs.size() == shapes.size() && (also.empty() || also.size() == shapes.size()),
                 "native kernel: expected 8 metrics and 16 outputs");
@@ -129,9 +156,17 @@ class Kernel {
         o[15].at<int64_t>(b)[0] = stp;
         observe_one(b, s, stp, o[0].at<float>(b), o[1].at<bool>(b), o[2].at<float>(b));
         for (size_t k = 0; k < extra.size(); ++k)  // the second copy, from the row just written (in cache)
-          if (extra[k].ptr != nullptr) std::memcpy(extra[k].at<char>(b), o[k].at<char>(b), o[k].row_bytes);
+          if (extra[k].ptr != nullptr) copy_row(extra[k].at<char>(b), o[k].at<char>(b), o[k].row_bytes);
       }
     });
+    int64_t count = 0;
+    int64_t* idx = finished.has_value() ? finished->data_ptr<int64_t>() : nullptr;
+    for (int64_t b = 0; b < B; ++b)
+      if (o[3].at<bool>(b)[0]) {
+        if (idx != nullptr) idx[count] = b;
+        ++count;
+      }
+    return count;
   }
 
   // The observation of the current state (observation, visible, state) of every environment, or of
@@ -509,6 +544,41 @@ void put_columns(const std::vector<torch::Tensor>& dsts, const std::vector<torch
   }
 }
 
+// The rows idx of the sources ([B, ...], each row contiguous, at any stride between rows), packed: row c
+// of the result holds environment idx[c]'s rows of every source, one after the other ([k, W] bytes, W
+// the sum of the sources' row sizes).
+torch::Tensor pack_rows(const std::vector<torch::Tensor>& srcs, const torch::Tensor& idx) {
+  const torch::Tensor rows = checked_index(idx);
+  const int64_t k = rows.numel(), *row = rows.data_ptr<int64_t>();
+  struct Src {
+    const char* ptr;
+    int64_t stride, bytes;
+  };
+  std::vector<Src> in;
+  int64_t width = 0;
+  for (const torch::Tensor& src : srcs) {
+    TORCH_CHECK(src.device().is_cpu() && src.dim() > 0, "pack_rows: CPU tensors with a batch dimension expected");
+    int64_t elems = 1;
+    for (int64_t j = src.dim() - 1; j >= 1; --j) {
+      TORCH_CHECK(src.stride(j) == elems, "pack_rows: each row of a source must be contiguous");
+      elems *= src.size(j);
+    }
+    for (int64_t c = 0; c < k; ++c)
+      TORCH_CHECK(row[c] >= 0 && row[c] < src.size(0), "pack_rows: environment index out of range");
+    in.push_back(Src{static_cast<const char*>(src.data_ptr()), src.stride(0) * src.element_size(),
+                     elems * src.element_size()});
+    width += elems * src.element_size();
+  }
+  torch::Tensor out = torch::empty({k, width}, torch::kUInt8);
+  char* o = reinterpret_cast<char*>(out.data_ptr<uint8_t>());
+  for (int64_t c = 0; c < k; ++c)
+    for (const Src& r : in) {
+      copy_row(o, r.ptr + row[c] * r.stride, r.bytes);
+      o += r.bytes;
+    }
+  return out;
+}
+
 // dst.index_fill_(dim, idx, value) for each pair.
 void fill_columns(const std::vector<torch::Tensor>& dsts, const std::vector<double>& values,
                   const torch::Tensor& idx, int64_t dim) {
@@ -531,18 +601,181 @@ void fill_columns(const std::vector<torch::Tensor>& dsts, const std::vector<doub
   }
 }
 
+template <int64_t N>
+inline void copy_rows(char* dst, const char* src, int64_t count, int64_t src_stride) {
+  for (int64_t k = 0; k < count; ++k) std::memcpy(dst + k * N, src + k * src_stride, N);
+}
+
+// a row to put at position `k` of a run instead of the source's: (k, its bytes)
+using Patch = std::pair<int64_t, const char*>;
+
+inline void copy_rows_plain(char* dst, const char* src, int64_t count, int64_t src_stride, int64_t bytes) {
+  switch (bytes) {  // the common row sizes as fixed-size copies (a flag, a scalar, a UAV's values)
+    case 1: copy_rows<1>(dst, src, count, src_stride); break;
+    case 4: copy_rows<4>(dst, src, count, src_stride); break;
+    case 8: copy_rows<8>(dst, src, count, src_stride); break;
+    case 12: copy_rows<12>(dst, src, count, src_stride); break;
+    default:
+      for (int64_t k = 0; k < count; ++k) std::memcpy(dst + k * bytes, src + k * src_stride, bytes);
+  }
+}
+
+// `count` rows of `bytes` each, `src_stride` apart, into one contiguous run at dst, the `patches` in place of
+// their rows. Runs of 256 bytes and more are gathered (and patched) in a buffer in the L1 cache, then
+// written with non-temporal stores on their whole 64-byte lines (regular ones at the two ends): a rollout's
+// result is not read again while it is written, so its lines are neither fetched before being overwritten
+// (as plain stores do) nor left to push the stage out of the cache. (Streamed row by row instead, every
+// 480-byte row would end in partial lines: slower than plain stores.)
+inline void put_run(char* dst, const char* src, int64_t count, int64_t src_stride, int64_t bytes,
+                    const std::vector<Patch>& patches) {
+#if defined(__SSE2__)
+  alignas(64) static thread_local char bounce[16384];
+  const int64_t per_pass = static_cast<int64_t>(sizeof(bounce)) / bytes;
+  if (count * bytes >= 256 && bytes >= 16 && per_pass > 0) {
+    for (int64_t k0 = 0; k0 < count; k0 += per_pass) {
+      const int64_t rows = std::min(per_pass, count - k0), len = rows * bytes;
+      for (int64_t k = 0; k < rows; ++k) std::memcpy(bounce + k * bytes, src + (k0 + k) * src_stride, bytes);
+      for (const Patch& p : patches)
+        if (p.first >= k0 && p.first < k0 + rows) std::memcpy(bounce + (p.first - k0) * bytes, p.second, bytes);
+      char* d = dst + k0 * bytes;
+      const int64_t head = std::min<int64_t>(len, (64 - (reinterpret_cast<uintptr_t>(d) & 63)) & 63);
+      std::memcpy(d, bounce, head);
+      int64_t i = head;
+      for (; i + 64 <= len; i += 64) {
+        const __m128i* in = reinterpret_cast<const __m128i*>(bounce + i);
+        __m128i* out = reinterpret_cast<__m128i*>(d + i);
+        _mm_stream_si128(out, _mm_loadu_si128(in));
+        _mm_stream_si128(out + 1, _mm_loadu_si128(in + 1));
+        _mm_stream_si128(out + 2, _mm_loadu_si128(in + 2));
+        _mm_stream_si128(out + 3, _mm_loadu_si128(in + 3));
+      }
+      std::memcpy(d + i, bounce + i, len - i);
+    }
+    return;
+  }
+#endif
+  copy_rows_plain(dst, src, count, src_stride, bytes);
+  for (const Patch& p : patches) copy_row(dst + p.first * bytes, p.second, bytes);
+}
+
+// Where dst[:, t0] starts, for a source of rows of `row` elements: dst [B, T, ...], its rows (b, t)
+// contiguous and adjacent in t, holding `count` steps from t0 on.
+char* steps_at(const torch::Tensor& dst, const torch::Tensor& src, int64_t t0, int64_t count) {
+  TORCH_CHECK(dst.device().is_cpu() && dst.dim() == src.dim() && dst.scalar_type() == src.scalar_type() &&
+                  dst.size(0) == src.size(1),
+              "put_steps: a [B, T, ...] destination of the source's dtype and batch expected");
+  int64_t row = 1;
+  for (int64_t j = dst.dim() - 1; j >= 2; --j) {
+    TORCH_CHECK(dst.size(j) == src.size(j) && dst.stride(j) == row, "put_steps: a destination's rows must be "
+                "contiguous and shaped as the source's");
+    row *= dst.size(j);
+  }
+  TORCH_CHECK((dst.size(1) == 1 || dst.stride(1) == row) && t0 >= 0 && t0 + count <= dst.size(1),
+              "put_steps: the destination must be [B, T, ...] with T >= t0 + K, its steps adjacent");
+  return static_cast<char*>(dst.data_ptr()) + t0 * row * dst.element_size();
+}
+
+// dst[:, t0 + k] = src[k] for k < K, and where also[i] is given also[i][:, also_t0 + k] = src[k] for the
+// steps it holds (k < min(K, T - also_t0)): src [K, B, ...] contiguous (K steps of a batch, written
+// time-major, one contiguous row per environment and step), the destinations [B, T, ...] (a rollout's
+// result, at any stride between environments). Each environment's K rows of a key become one contiguous run
+// of each destination, so the result's memory is written in runs of K rows instead of one row per step T
+// rows apart (torch's strided copy_ pays a loop per row, several times this); the source rows, read once,
+// go to both destinations. Then, in dst only, the kept rows: entry e puts row c of kept_rows[e] (rows
+// packed by pack_rows, key i at byte kept_offsets[i], -1 for none) into dst[kept_idx[e][c], kept_steps[e]]
+// (in the entries' order): written while the environment's run is in the cache.
+void put_steps(const std::vector<torch::Tensor>& dsts, const std::vector<torch::Tensor>& srcs, int64_t t0,
+               const std::vector<c10::optional<torch::Tensor>>& also, int64_t also_t0,
+               const std::vector<int64_t>& kept_steps, const std::vector<torch::Tensor>& kept_idx,
+               const std::vector<torch::Tensor>& kept_rows, const std::vector<int64_t>& kept_offsets) {
+  TORCH_CHECK(dsts.size() == srcs.size() && (also.empty() || also.size() == srcs.size()),
+              "put_steps: as many sources as destinations expected");
+  const size_t E = kept_steps.size();
+  TORCH_CHECK(kept_idx.size() == E && kept_rows.size() == E && (E == 0 || kept_offsets.size() == srcs.size()),
+              "put_steps: a step, rows and their values for each kept entry, an offset for each key");
+  std::vector<torch::Tensor> idx(E);
+  std::vector<const int64_t*> rows(E);  // per entry: its rows, how many, its packed values and their width
+  std::vector<int64_t> count(E), width(E);
+  std::vector<const char*> values(E);
+  for (size_t e = 0; e < E; ++e) {
+    idx[e] = checked_index(kept_idx[e]);
+    rows[e] = idx[e].data_ptr<int64_t>(), count[e] = idx[e].numel();
+    TORCH_CHECK(kept_rows[e].scalar_type() == torch::kUInt8 && kept_rows[e].is_contiguous() &&
+                    kept_rows[e].dim() == 2 && kept_rows[e].size(0) == count[e],
+                "put_steps: kept rows must be packed [k, W] bytes");
+    values[e] = reinterpret_cast<const char*>(kept_rows[e].data_ptr<uint8_t>()), width[e] = kept_rows[e].size(1);
+  }
+  // the kept rows by environment (entries in their order): first[b] .. first[b + 1] index `kept`
+  const int64_t B = srcs.empty() ? 0 : srcs[0].size(1);
+  std::vector<int64_t> first(B + 1, 0);
+  std::vector<std::pair<int64_t, int64_t>> kept;  // (entry, row in it)
+  for (size_t e = 0; e < E; ++e)
+    for (int64_t c = 0; c < count[e]; ++c) {
+      TORCH_CHECK(rows[e][c] >= 0 && rows[e][c] < B, "put_steps: kept row out of range");
+      ++first[rows[e][c] + 1];
+    }
+  for (int64_t b = 0; b < B; ++b) first[b + 1] += first[b];
+  kept.resize(first[B]);
+  {
+    std::vector<int64_t> fill(first.begin(), first.end() - 1);
+    for (size_t e = 0; e < E; ++e)
+      for (int64_t c = 0; c < count[e]; ++c) kept[fill[rows[e][c]]++] = {static_cast<int64_t>(e), c};
+  }
+  for (size_t i = 0; i < dsts.size(); ++i) {
+    const torch::Tensor& src = srcs[i];
+    TORCH_CHECK(src.device().is_cpu() && src.is_contiguous() && src.dim() >= 2,
+                "put_steps: a contiguous [K, B, ...] source expected");
+    TORCH_CHECK(src.size(1) == B, "put_steps: sources of one batch expected");
+    const int64_t K = src.size(0), bytes = src[0][0].numel() * src.element_size();
+    char* out = steps_at(dsts[i], src, t0, K);
+    const int64_t stride = dsts[i].stride(0) * dsts[i].element_size();
+    char* out2 = nullptr;
+    int64_t K2 = 0, stride2 = 0;
+    if (!also.empty() && also[i].has_value()) {
+      K2 = std::max<int64_t>(0, std::min(K, also[i]->size(1) - also_t0));
+      out2 = steps_at(*also[i], src, also_t0, K2);
+      stride2 = also[i]->stride(0) * also[i]->element_size();
+    }
+    const int64_t offset = E ? kept_offsets[i] : -1;
+    for (size_t e = 0; e < E && offset >= 0; ++e)
+      TORCH_CHECK(kept_steps[e] >= t0 && kept_steps[e] < t0 + K && offset + bytes <= width[e],
+                  "put_steps: a kept entry outside the steps or the packed rows");
+    const char* in = static_cast<const char*>(src.data_ptr());
+    const std::vector<Patch> none;
+    std::vector<Patch> patches;
+    for (int64_t b = 0; b < B; ++b) {
+      patches.clear();
+      for (int64_t p = offset < 0 ? 0 : first[b]; offset >= 0 && p < first[b + 1]; ++p) {
+        const int64_t e = kept[p].first, c = kept[p].second;
+        patches.emplace_back(kept_steps[e] - t0, values[e] + c * width[e] + offset);
+      }
+      put_run(out + b * stride, in + b * bytes, K, B * bytes, bytes, patches);
+      if (K2 > 0) put_run(out2 + b * stride2, in + b * bytes, K2, B * bytes, bytes, none);
+    }
+  }
+#if defined(__SSE2__)
+  _mm_sfence();  // the streamed stores ordered before anything that reads the result
+#endif
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("put_columns", &put_columns, pybind11::arg("dsts"), pybind11::arg("srcs"), pybind11::arg("idx"),
         pybind11::arg("dim"));
+  m.def("put_steps", &put_steps, pybind11::arg("dsts"), pybind11::arg("srcs"), pybind11::arg("t0"),
+        pybind11::arg("also") = std::vector<c10::optional<torch::Tensor>>{}, pybind11::arg("also_t0") = 0,
+        pybind11::arg("kept_steps") = std::vector<int64_t>{}, pybind11::arg("kept_idx") = std::vector<torch::Tensor>{},
+        pybind11::arg("kept_rows") = std::vector<torch::Tensor>{}, pybind11::arg("kept_offsets") = std::vector<int64_t>{});
+  m.def("pack_rows", &pack_rows, pybind11::arg("srcs"), pybind11::arg("idx"));
   m.def("fill_columns", &fill_columns, pybind11::arg("dsts"), pybind11::arg("values"), pybind11::arg("idx"),
         pybind11::arg("dim"));
   pybind11::class_<Kernel>(m, "Kernel")
       .def(pybind11::init<std::vector<int64_t>, std::vector<double>, std::vector<torch::Tensor>>())
       .def("step", &Kernel::step)
       .def("step_into", &Kernel::step_into, pybind11::arg("action"), pybind11::arg("metric"), pybind11::arg("outs"),
-           pybind11::arg("also") = std::vector<c10::optional<torch::Tensor>>{})
+           pybind11::arg("also") = std::vector<c10::optional<torch::Tensor>>{},
+           pybind11::arg("finished") = pybind11::none())
       .def("observe_into", &Kernel::observe_into, pybind11::arg("steps"), pybind11::arg("idx"), pybind11::arg("outs"),
            pybind11::arg("compact") = false)
       .def("observe", &Kernel::observe, pybind11::arg("steps"), pybind11::arg("idx") = pybind11::none(),

@@ -4,11 +4,12 @@ TorchRL's generic rollout (``EnvBase.rollout`` → ``_rollout_nonstop``) keeps e
 tensordict (fresh output tensors, plus the copies its partial-reset merge makes) and stacks
 them into ``[B, T]`` at the end: every output is written twice, into memory that is fresh
 each time, and the stacking alone cost as much as the compiled step (``docs/performance.md``).
-Here the buffers of the result are allocated once, up front, and each step writes into its
-time slice: the step's outputs into ``("next", ...)[:, t]`` and, as the next step's root
-(what ``step_mdp`` would carry over), into ``[:, t + 1]``; the new episodes of finished
-environments overwrite their rows there. Only the keys the policy writes (the action, any of
-its own) are kept per step and stacked at the end, as TorchRL does.
+Here the buffers of the result are allocated once, up front; each step's outputs are written
+into a small time-major stage, which also serves as the next step's root (what ``step_mdp``
+would carry over, with the new episodes of finished environments in their rows), and every few
+steps the stage goes into the result's time slices ``("next", ...)[:, t]`` and ``[:, t + 1]``
+(:class:`RolloutBuffers`). Only the keys the policy writes (the action, any of its own) are kept
+per step and stacked at the end, as TorchRL does.
 
 The result is TorchRL's, tensor for tensor (``tests/test_env_rollout.py`` runs both side by
 side); the per-step bookkeeping it reproduces is TorchRL's ``_rollout_nonstop``,
@@ -25,10 +26,11 @@ from typing import TYPE_CHECKING, Any, Callable
 import torch
 from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
 
-from .native import OUTPUT_KEYS, fill_columns
+from .native import OUTPUT_KEYS, fill_columns, pack_rows, put_steps, unpack_rows
 from .specs import METRIC_KEYS
 
 if TYPE_CHECKING:
+    from .native import NativeKernel
     from .swarm import SwarmAvoidanceEnv
 
 Key = tuple[str, ...]
@@ -38,10 +40,6 @@ Policy = Callable[[TensorDictBase], TensorDictBase]
 STEP_KEYS: tuple[Key, ...] = tuple(
     ("agents", key) if key in ("observation", "visible", "individual_reward", "reward") else (key,) for key in OUTPUT_KEYS
 ) + tuple(("metrics", key) for key in METRIC_KEYS)
-# the direct rollout up to this batch size: its writes land in rows T apart in the [B, T] buffers, which
-# at B = 1024 (3U2O, 60 steps) measured 1.25-2x faster than TorchRL's rollout, at B = 16384 (20 steps)
-# 1.4x slower (the step's strided writes no longer fit the caches); the crossover is not measured
-DIRECT_ROLLOUT_MAX_BATCH = 2048
 
 
 def leaves(td: TensorDictBase) -> dict[Key, torch.Tensor]:
@@ -112,28 +110,111 @@ def empty_huge(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device)
     return torch.frombuffer(region, dtype=dtype, count=numel, offset=-start % HUGE_PAGE).view(shape)
 
 
-class RolloutBuffers:
-    """The ``[B, T, ...]`` tensors of a rollout's result for the environment's own keys: the root ones
-    (those a reset returns) and the step's outputs under ``"next"``; ``root_views(t)`` / ``next_views(t)``
-    are their time slices ``[:, t]`` (views: writing them writes the result).
+#: the steps a rollout stages time-major before they go to its result: at most this many, in at most
+#: :data:`STAGE_BYTES` (see :class:`RolloutBuffers`)
+MAX_STAGE_STEPS = 32
+STAGE_BYTES = 16 << 20
 
-    Written in place, slice by slice, they are the result itself: the memory is written once, the large
-    buffers in huge pages (:func:`empty_huge`). (Staging time-major and transposing at the end makes
-    each step's writes contiguous and the compiled step ~1.7x faster, but the transposing copy costs as
-    much again: measured no faster, at twice the memory.)
+
+class RolloutBuffers:
+    """The ``[B, T, ...]`` tensors of a rollout's result for the environment's own keys (the root ones, those
+    a reset returns, and the step's outputs under ``"next"``), and the stage each step is written into first.
+
+    A step writes every environment's outputs, some sixteen rows each, most of them a few bytes (flags,
+    rewards, metrics); in ``[B, T]`` memory those rows lie T rows apart, each in a cache line (and often a
+    page) of its own, and written there the compiled step took 2.5x as long as into contiguous ``[B]``
+    tensors. So step ``t`` is written into slot ``t % K`` of a time-major stage (contiguous ``[B, ...]``
+    rows, :meth:`next_views`), and every K steps :meth:`flush` copies the slots into the result, each
+    environment's K rows of a key as one run.
+
+    A slot is also the next step's root (:meth:`root_views`): the root of step ``t + 1`` is the outputs of
+    step ``t`` but for the reward and for the rows of the environments that start a new episode there.
+    Those rows are overwritten in the slot, after :meth:`keep_rows` has kept the outputs they held; the
+    flush writes each slot into both ``("next", ...)[:, t]`` and ``[:, t + 1]``, with the kept rows in
+    ``("next", ...)[:, t]`` (half the memory traffic of a second copy of every row, written by the step
+    for the root). The compiled flush (:func:`~code_torchrl.envs.native.put_steps`) writes the result's
+    long runs with non-temporal stores.
+
+    Measured alternatives, all slower: the whole rollout staged and transposed at the end (the stage as
+    large as the result, read back from memory); observations and states (most of the bytes) written
+    straight into the result and only the small rows staged; the result in huge pages below
+    :data:`HUGE_PAGE_MIN_BYTES` (fresh pages each rollout, where ``malloc`` hands over the last result's,
+    already paged in); a stage of fewer than ~20 steps (3U2O, B = 1024).
     """
 
-    def __init__(self, first: TensorDictBase, next_layout: dict[Key, tuple[torch.Size, torch.dtype]], T: int) -> None:
+    def __init__(self, first: TensorDictBase, next_layout: dict[Key, tuple[torch.Size, torch.dtype]], T: int,
+                 native: NativeKernel | None = None) -> None:
         B, have, dev = first.batch_size[0], leaves(first), first.device
-        self.root = {key: empty_huge((B, T, *have[key].shape[1:]), have[key].dtype, dev)
-                     for key in next_layout if key in have}
+        self.root_keys = [key for key in next_layout if key in have]
+        self.root = {key: empty_huge((B, T, *have[key].shape[1:]), have[key].dtype, dev) for key in self.root_keys}
         self.next = {key: empty_huge((B, T, *shape), dtype, dev) for key, (shape, dtype) in next_layout.items()}
-
-    def root_views(self, t: int) -> dict[Key, torch.Tensor]:
-        return {key: buf[:, t] for key, buf in self.root.items()}
+        step_bytes = B * sum(math.prod(shape) * dtype.itemsize for shape, dtype in next_layout.values())
+        # two slots at least: a step reads the root in the last one and writes its outputs into the next
+        self.K = max(2, min(T, MAX_STAGE_STEPS, STAGE_BYTES // max(step_bytes, 1)))
+        self.stage = {key: torch.empty((self.K, B, *shape), dtype=dtype, device=dev)
+                      for key, (shape, dtype) in next_layout.items()}
+        # each slot's views, made once (a step asks for them three times)
+        self.slots = [{key: buf[j] for key, buf in self.stage.items()} for j in range(self.K)]
+        self.slot_roots = [{key: slot[key] for key in self.root_keys} for slot in self.slots]
+        self.first_root = {key: buf[:, 0] for key, buf in self.root.items()}
+        self.is_root = [key in self.root for key in self.stage]
+        self.T, self.start, self.native = T, 0, native  # start: the first step the stage holds (a multiple of K)
+        # per slot, the indices of the environments its step finished (they index the slot's kept rows)
+        self.finished = torch.empty((self.K, B), dtype=torch.int64, device=dev)
+        # what a slot held before the next root overwrote it, to put back into the outputs: the new
+        # episodes' rows, packed (step -> (rows, packed)), and whole leaves ((step, key, values), in the
+        # order kept: put back last first)
+        self.kept_rows: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self.kept_leaves: list[tuple[int, Key, torch.Tensor]] = []
 
     def next_views(self, t: int) -> dict[Key, torch.Tensor]:
-        return {key: buf[:, t] for key, buf in self.next.items()}
+        """Where the outputs of step ``t`` go: its slot."""
+        return self.slots[t % self.K]
+
+    def root_views(self, t: int) -> dict[Key, torch.Tensor]:
+        """Where the root of step ``t`` is: the slot of step ``t - 1`` (the first step's in the result)."""
+        return self.first_root if t == 0 else self.slot_roots[(t - 1) % self.K]
+
+    def keep_rows(self, t: int, idx: torch.Tensor) -> None:
+        """Keep the outputs of step ``t`` in the rows ``idx`` of the root's keys, before the new
+        episodes there overwrite them in the slot (which becomes the next root); :meth:`flush` puts them back."""
+        self.kept_rows[t] = (idx, pack_rows(self.native, list(self.slot_roots[t % self.K].values()), idx))
+
+    def replace_root(self, t: int, key: Key, value: torch.Tensor) -> None:
+        """The root of step ``t`` holds ``value`` at ``key`` (a leaf the policy replaced, a full reset's)."""
+        view = self.root_views(t)[key]
+        if t > 0:  # the slot holds step t - 1's outputs (flushed only when step t is about to be written)
+            held = view.clone()
+            if t - 1 in self.kept_rows:  # and the new episodes' rows: what the step returned there is kept
+                idx, packed = self.kept_rows[t - 1]
+                rows = unpack_rows(packed, list(self.slot_roots[(t - 1) % self.K].values()))
+                held.index_copy_(0, idx, rows[self.root_keys.index(key)])
+            self.kept_leaves.append((t - 1, key, held))
+        view.copy_(value)
+
+    def full(self, t: int) -> bool:
+        """Whether the stage holds K steps before step ``t`` (time to :meth:`flush`)."""
+        return t - self.start >= self.K
+
+    def flush(self, t: int) -> None:
+        """The staged steps before ``t`` into the result: their outputs, the roots that follow them, and what
+        was kept put back into the outputs (the kept leaves last kept first: each holds what the slot held
+        before it was kept)."""
+        n = t - self.start
+        if n <= 0:
+            return
+        kept = [(step, idx, packed) for step, (idx, packed) in self.kept_rows.items()]
+        put_steps(self.native, list(self.next.values()), [buf[:n] for buf in self.stage.values()],
+                  self.start, [self.root.get(key) for key in self.stage], self.start + 1, kept, self.is_root)
+        for step, key, held in reversed(self.kept_leaves):
+            self.next[key][:, step].copy_(held)
+        self.kept_rows.clear()
+        self.kept_leaves.clear()
+        self.start = t
+
+    def result_step(self, s: int) -> tuple[dict[Key, torch.Tensor], dict[Key, torch.Tensor]]:
+        """The root and the outputs of step ``s`` in the result (a flushed step): views ``[:, s]``."""
+        return {key: buf[:, s] for key, buf in self.root.items()}, {key: buf[:, s] for key, buf in self.next.items()}
 
 
 class PolicyKeys:
@@ -159,13 +240,14 @@ class PolicyKeys:
 
 
 def split_root(td: TensorDictBase, views: dict[Key, torch.Tensor], keys: list[Key] | None
-               ) -> dict[Key, torch.Tensor] | None:
-    """The policy's leaves of the root ``td`` after the policy ran; the environment's leaves that the
-    policy replaced are copied into their views (the result holds what the root held, as TorchRL's
-    stacking would). ``None`` where the structure is not one the direct rollout handles: other leaf keys
-    than ``keys`` (the first step's), leaves that are not plain tensors of batch ``[B]``."""
+               ) -> tuple[dict[Key, torch.Tensor], dict[Key, torch.Tensor]] | None:
+    """The policy's leaves of the root ``td`` after the policy ran, and the environment's leaves it replaced
+    (to be written into their views: the result holds what the root held, as TorchRL's stacking would).
+    ``None`` where the structure is not one the direct rollout handles: other leaf keys than ``keys`` (the
+    first step's), leaves that are not plain tensors of batch ``[B]``."""
     B = td.batch_size[0]
     own: dict[Key, torch.Tensor] = {}
+    replaced: dict[Key, torch.Tensor] = {}
     seen = 0
     for key, val in td.items(True, True):
         key = key if isinstance(key, tuple) else (key,)
@@ -179,11 +261,10 @@ def split_root(td: TensorDictBase, views: dict[Key, torch.Tensor], keys: list[Ke
             if val is not view:
                 if type(val) is not torch.Tensor or val.shape != view.shape or val.dtype != view.dtype:
                     return None
-                view.copy_(val)
+                replaced[key] = val
     if seen != len(views) or (keys is not None and list(own) != keys):
         return None
-    return own
-
+    return own, replaced
 
 
 class DirectRollout:
@@ -203,7 +284,7 @@ class DirectRollout:
         return (args["auto_reset"] and args["break_when_any_done"] is False and not args["break_when_all_done"]
                 and all(args[key] is None for key in ("callback", "actions", "out", "storing_device"))
                 and not args["auto_cast_to_device"] and not args["set_truncated"] and args["max_steps"] >= 1
-                and not env._has_dynamic_specs and env.batch_size[0] <= DIRECT_ROLLOUT_MAX_BATCH
+                and not env._has_dynamic_specs
                 and (td is None or (type(td) is TensorDict and td.batch_size == env.batch_size))
                 and env._direct_steps_apply())
 
@@ -212,7 +293,7 @@ class DirectRollout:
         env = self.env
         if type(first) is not TensorDict or first.device != env.device:
             return self.generic_rest([], first, policy, T, contiguous, called=False)
-        buffers = RolloutBuffers(first, self._layout(), T)
+        buffers = RolloutBuffers(first, self._layout(), T, env._native)
         views = buffers.root_views(0)
         for key, view in views.items():
             view.copy_(first.get(key))
@@ -221,24 +302,31 @@ class DirectRollout:
         carried = {key: val for key, val in leaves(first).items() if key not in views}
         for t in range(T):
             root = build(template, {**views, **carried})
-            root.update(policy(root))  # as TorchRL's loop: the policy may return another tensordict
-            mine = split_root(root, views, None if t == 0 else list(own.carried))
-            if mine is None:  # a structure the buffers do not hold: TorchRL's loop from here
+            out = policy(root)
+            if out is not root:  # as TorchRL's loop: the policy may return another tensordict
+                root.update(out)
+            split = split_root(root, views, None if t == 0 else list(own.carried))
+            if split is None:  # a structure the buffers do not hold: TorchRL's loop from here
                 return self.generic_rest(self._steps_so_far(buffers, own, template, t), root, policy, T - t,
                                          contiguous, called=True)
+            mine, replaced = split
+            for key, val in replaced.items():
+                buffers.replace_root(t, key, val)
             template = root if t == 0 else template
             own.record(mine)
-            after = None if t == T - 1 else buffers.root_views(t + 1)
-            self._step_into(env._action(root), buffers.next_views(t), after)
-            if after is not None:
-                views, carried = after, self._reset_into(template, after, own)
+            if buffers.full(t):  # the stage holds K steps: into the result, before step t takes a slot
+                buffers.flush(t)
+            idx = self._step_into(env._action(root), buffers.next_views(t), buffers.finished[t % buffers.K])
+            if t < T - 1:
+                views, carried = buffers.root_views(t + 1), self._reset_into(template, buffers, t, idx, own)
                 if isinstance(carried, TensorDictBase):  # a full reset gave an unusual structure
                     return self.generic_rest(self._steps_so_far(buffers, own, template, t + 1), carried, policy,
                                              T - t - 1, contiguous, called=False)
-        env._metric = {key: val.clone() for key, val in env._metric.items()}  # not views of the result
+        buffers.flush(T)
+        env._metric = {key: val.clone() for key, val in env._metric.items()}  # not views of the stage
         B = env.batch_size[0]
         result = build(template, {**buffers.root, **own.stacked()}, batch=(B, T))
-        nxt = build(self._next_td(buffers.next_views(0)), buffers.next, batch=(B, T))
+        nxt = build(self._next_td(buffers.result_step(0)[1]), buffers.next, batch=(B, T))
         result._set_str("next", nxt, validated=True, inplace=False)
         result.refine_names(..., "time")  # as TorchRL's rollout names its result
         return result
@@ -260,40 +348,42 @@ class DirectRollout:
         return self.env._pack(agents, {key: views[(key,)] for key in ("state", "done", "terminated", "truncated")},
                               {key: views[("metrics", key)] for key in METRIC_KEYS})
 
-    def _step_into(self, action: torch.Tensor, nxt: dict[Key, torch.Tensor], after: dict[Key, torch.Tensor] | None
-                   ) -> None:
-        """One step, its outputs written into ``nxt`` and (but the reward) ``after``, the next root's
-        views; the running metrics then are those views."""
+    def _step_into(self, action: torch.Tensor, nxt: dict[Key, torch.Tensor], finished: torch.Tensor) -> torch.Tensor:
+        """One step, its outputs written into ``nxt`` (keyed as :data:`STEP_KEYS`); the running metrics then
+        are those views. Returns the indices of the environments it finished (a view of ``finished``, int64
+        [B], where the compiled kernel writes them)."""
         env = self.env
         if env._native is not None:
-            env._check_finite(action)
-            env._native.step_into(action.view(env._agents_bs), env._metric, [nxt[key] for key in STEP_KEYS],
-                                  None if after is None else [after.get(key) for key in STEP_KEYS])
-        else:
-            out = env._advance(action, None)
-            for key, val in zip(STEP_KEYS, [out[name] for name in OUTPUT_KEYS] + [env._metric[k] for k in METRIC_KEYS]):
-                nxt[key].copy_(val)
-                if after is not None and key in after:
-                    after[key].copy_(val)
-        env._metric = {key: (nxt if after is None else after)[("metrics", key)] for key in METRIC_KEYS}
+            count = env._native.step_into(action.view(env._agents_bs), env._metric, [nxt[key] for key in STEP_KEYS],
+                                          finished=finished)
+            env._metric = {key: nxt[("metrics", key)] for key in METRIC_KEYS}
+            return finished[:count]
+        out = env._advance(action, None)
+        for key, val in zip(STEP_KEYS, [out[name] for name in OUTPUT_KEYS] + [env._metric[k] for k in METRIC_KEYS]):
+            nxt[key].copy_(val)
+        env._metric = {key: nxt[("metrics", key)] for key in METRIC_KEYS}
+        return nxt[("done",)].view(-1).nonzero().squeeze(-1)
 
-    def _reset_into(self, template: TensorDict, after: dict[Key, torch.Tensor], own: PolicyKeys
+    def _reset_into(self, template: TensorDict, buffers: RolloutBuffers, t: int, idx: torch.Tensor, own: PolicyKeys
                     ) -> dict[Key, torch.Tensor] | TensorDictBase:
-        """New episodes for the environments the step finished, written into their rows of the next root's
-        views ``after``; the policy's keys to carry into that root (or, where a full reset returned a
-        structure the buffers do not hold, that next root)."""
+        """New episodes for the environments ``idx`` that step ``t`` finished, written into their rows of the
+        root of step ``t + 1`` (step ``t``'s slot, whose outputs there are kept first); the policy's keys to
+        carry into that root (or, where a full reset returned a structure the buffers do not hold, that next
+        root)."""
         env = self.env
-        done = after[("done",)]
-        if not bool(done.any()):
+        after = buffers.root_views(t + 1)
+        if not idx.numel():
             return own.carried
-        if bool(done.all()):  # a full reset (every environment at once, at B = 1 every time): TorchRL's path
+        if idx.numel() == env.batch_size[0]:  # a full reset (every environment at once, at B = 1 every time): TorchRL's path
             root = env.maybe_reset(build(template, {**after, **own.carried}))
-            carried = split_root(root, after, list(own.carried)) if type(root) is TensorDict else None
-            if carried is None:
+            split = split_root(root, after, list(own.carried)) if type(root) is TensorDict else None
+            if split is None:
                 return root
-            own.carried = carried
-            return carried
-        idx = done.view(-1).nonzero().squeeze(-1)
+            own.carried, replaced = split
+            for key, val in replaced.items():
+                buffers.replace_root(t + 1, key, val)
+            return own.carried
+        buffers.keep_rows(t, idx)
         env._begin_episodes(idx, in_place=True)
         rows = (after[("agents", "observation")], after[("agents", "visible")], after[("state",)])
         if env._native is not None:
@@ -310,10 +400,12 @@ class DirectRollout:
                       ) -> list[TensorDictBase]:
         """The first ``t`` steps as the tensordicts TorchRL's loop keeps (copies, as a lazy stack of views
         would keep the whole buffers alive)."""
+        buffers.flush(t)
         steps = []
         for s in range(t):
-            td = build(template, {**buffers.root_views(s), **own.steps[s]})
-            td._set_str("next", self._next_td(buffers.next_views(s)), validated=True, inplace=False)
+            root, nxt = buffers.result_step(s)
+            td = build(template, {**root, **own.steps[s]})
+            td._set_str("next", self._next_td(nxt), validated=True, inplace=False)
             steps.append(td.clone())
         return steps
 

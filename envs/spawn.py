@@ -47,10 +47,13 @@ class Spawner:
         sq = seg * seg
         dirs = seg / (sq[:, :, :1] + sq[:, :, 1:]).sqrt().clamp_min(1e-6)
         d_uu, d_uo = self.rules.spawn_distances(sc.uav_pos, sc.obstacle_pos)  # B-first [k]
-        return {
+        wp = torch.cat([wp, dirs], dim=2)
+        ovel = sc.obstacle_vel.permute(1, 2, 0)
+        return {  # what the workspace derives from them too: computed here once for the whole pool
             "uav_pos": pos, "heading_plus_pi": torch.remainder(sc.uav_heading.t() + math.pi, _TWO_PI),
-            "wp": torch.cat([wp, dirs], dim=2), "obs_pos": sc.obstacle_pos.permute(1, 2, 0),
-            "ovel": sc.obstacle_vel.permute(1, 2, 0), "min_dist_u2u": d_uu, "min_dist_u2o": d_uo,
+            "wp": wp, "obs_pos": sc.obstacle_pos.permute(1, 2, 0), "ovel": ovel,
+            "obstacle_disp": ovel * self.rules.dt, "state_obstacle_vel": ovel / self.rules.uav_speed,
+            "current_wp": wp[:, :1], "target_xy": wp[:, 0, :2], "min_dist_u2u": d_uu, "min_dist_u2o": d_uo,
         }
 
     def draw_all(self, k: int) -> dict[str, torch.Tensor]:
@@ -88,12 +91,11 @@ class Spawner:
 
     def _tables(self, t: dict[str, torch.Tensor]) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
         """The batch-last tables a new episode takes from the drawn scenarios ``t``: (buffer, columns)."""
-        ws, rules = self.ws, self.rules
-        pos, wp, ovel = t["uav_pos"], t["wp"], t["ovel"]
+        ws, pos = self.ws, t["uav_pos"]
         return ((ws.uav_xy, pos), (ws.start, pos), (ws.heading_plus_pi_nb, t["heading_plus_pi"]),
-                (ws.waypoints, wp), (ws.obstacle_xy, t["obs_pos"]), (ws.obstacle_vel, ovel),
-                (ws.obstacle_disp, ovel * rules.dt), (ws.state_obstacle_vel, ovel / rules.uav_speed),
-                (ws.current_wp, wp[:, :1]), (ws.target_xy, wp[:, 0, :2]))
+                (ws.waypoints, t["wp"]), (ws.obstacle_xy, t["obs_pos"]), (ws.obstacle_vel, t["ovel"]),
+                (ws.obstacle_disp, t["obstacle_disp"]), (ws.state_obstacle_vel, t["state_obstacle_vel"]),
+                (ws.current_wp, t["current_wp"]), (ws.target_xy, t["target_xy"]))
 
     def _fills(self) -> tuple[tuple[torch.Tensor, float], ...]:
         """The per-UAV tables a new episode sets to one value: (buffer, value)."""

@@ -28,7 +28,7 @@ from torchrl.envs.utils import _make_compatible_policy
 
 from ._scalar import ScalarKernel
 from .kernel import BatchedKernel
-from .native import NativeKernel, fill_columns, put_columns
+from .native import NON_FINITE_ACTION, NativeKernel, fill_columns, put_columns
 from .partial import ResetObserver, merge_reset_rows, put_reset_rows, rows_mergeable
 from .physics import wrap_angle
 from .render import render_scene
@@ -411,7 +411,7 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
     @staticmethod
     def _check_finite(action: torch.Tensor) -> None:
         if not math.isfinite(float(action.sum())) and not bool(torch.isfinite(action).all()):
-            raise ValueError("SwarmAvoidanceEnv.step: action contains NaN or inf; allowed: finite values in [-1, 1]")
+            raise ValueError(NON_FINITE_ACTION)
 
     def _batched_step(self, action: torch.Tensor, partial: torch.Tensor | None) -> dict[str, torch.Tensor]:
         """The batched kernel's step; the environments that ``partial`` [B] marks False stay as they were."""

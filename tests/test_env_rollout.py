@@ -89,6 +89,42 @@ def test_direct_rollout_equals_torchrls(backend, scenario, B, policy_kind, reque
     assert_same(td_a, td_b)
 
 
+@pytest.mark.parametrize("backend", ["torch", "native"])
+@pytest.mark.parametrize("stage_steps", [2, 3])
+@pytest.mark.parametrize("B", [1, 5])
+def test_direct_rollout_with_a_short_stage_and_a_policy_that_replaces_env_leaves(backend, stage_steps, B, request,
+                                                                                  monkeypatch):
+    """A stage of 2 or 3 steps (flushed every few steps, its slots reused) and a policy that replaces the
+    environment's leaves of the root (the state, every step; the observation on odd steps): the result holds
+    what each root held, the outputs what each step returned, as TorchRL's rollout."""
+    if backend == "native":
+        request.getfixturevalue("native_toolchain")
+    monkeypatch.setattr(DirectRollout, "generic_rest", _refuse)
+    monkeypatch.setattr(rollout, "MAX_STAGE_STEPS", stage_steps)
+    direct, generic = _pair(backend, B, "3u2o", seed=3)
+
+    def policy_for(seed):
+        inner = _policy(3, seed, own_key=True)
+
+        def policy(td):
+            td = inner(td)
+            td.set("state", td["state"] * 2 + 1)
+            if int(td["metrics", "steps"].sum()) % 2:
+                td.set(("agents", "observation"), td["agents", "observation"] - 3)
+            return td
+
+        return policy
+
+    for T in (29, 7, 1):
+        a = direct.rollout(T, policy_for(T), auto_reset=True, break_when_any_done=False)
+        b = EnvBase.rollout(generic, T, policy_for(T), auto_reset=True, break_when_any_done=False)
+        assert_same(a, b)
+        if T == 29:
+            assert int(b["next", "done"].sum()) > B
+    for key in generic._metric:
+        assert torch.equal(direct._metric[key], generic._metric[key]), key
+
+
 @pytest.mark.parametrize("return_contiguous", [True, False, None])
 def test_direct_rollout_with_a_tensordict_passed_in(return_contiguous, monkeypatch):
     """A plain tensordict with a key of its own, passed as ``tensordict``; every ``return_contiguous``."""
@@ -222,3 +258,24 @@ def test_compiled_column_writes_equal_index_copy(B, monkeypatch):
                      env.observe()))
     for a, b in zip(*outs):
         assert_same(a, b)
+
+
+@pytest.mark.parametrize("backend", ["torch", "native"])
+def test_direct_rollout_refuses_a_non_finite_action(backend, request, monkeypatch):
+    """A NaN action half-way: the one-line error of ``env.step``, and the environments not stepped by it."""
+    if backend == "native":
+        request.getfixturevalue("native_toolchain")
+    monkeypatch.setattr(DirectRollout, "generic_rest", _refuse)
+    env = SwarmAvoidanceEnv(3, 2, batch_size=8, seed=0, backend=backend)
+    seen = []
+
+    def policy(td):
+        action = torch.zeros(8, 3, 1)
+        if len(seen) == 4:
+            action[5, 1] = float("nan")
+        seen.append(env._ws.uav_xy.clone())
+        return td.set(("agents", "action"), action)
+
+    with pytest.raises(ValueError, match=r"action contains NaN or inf; allowed: finite values in \[-1, 1\]"):
+        env.rollout(10, policy, auto_reset=True, break_when_any_done=False)
+    assert len(seen) == 5 and torch.equal(env._ws.uav_xy, seen[-1])
