@@ -620,41 +620,50 @@ inline void copy_rows_plain(char* dst, const char* src, int64_t count, int64_t s
   }
 }
 
-// `count` rows of `bytes` each, `src_stride` apart, into one contiguous run at dst, the `patches` in place of
-// their rows. Runs of 256 bytes and more are gathered (and patched) in a buffer in the L1 cache, then
-// written with non-temporal stores on their whole 64-byte lines (regular ones at the two ends): a rollout's
-// result is not read again while it is written, so its lines are neither fetched before being overwritten
-// (as plain stores do) nor left to push the stage out of the cache. (Streamed row by row instead, every
-// 480-byte row would end in partial lines: slower than plain stores.)
-inline void put_run(char* dst, const char* src, int64_t count, int64_t src_stride, int64_t bytes,
-                    const std::vector<Patch>& patches) {
+#if defined(__SSE2__)
+// `len` bytes from `buf` to `dst`: non-temporal stores on the whole 64-byte lines, regular ones at the two ends
+inline void stream_out(char* dst, const char* buf, int64_t len) {
+  const int64_t head = std::min<int64_t>(len, (64 - (reinterpret_cast<uintptr_t>(dst) & 63)) & 63);
+  std::memcpy(dst, buf, head);
+  int64_t i = head;
+  for (; i + 64 <= len; i += 64) {
+    const __m128i* in = reinterpret_cast<const __m128i*>(buf + i);
+    __m128i* out = reinterpret_cast<__m128i*>(dst + i);
+    _mm_stream_si128(out, _mm_loadu_si128(in));
+    _mm_stream_si128(out + 1, _mm_loadu_si128(in + 1));
+    _mm_stream_si128(out + 2, _mm_loadu_si128(in + 2));
+    _mm_stream_si128(out + 3, _mm_loadu_si128(in + 3));
+  }
+  std::memcpy(dst + i, buf + i, len - i);
+}
+#endif
+
+// `count` rows of `bytes` each, `src_stride` apart, into one contiguous run at dst with the `patches` in place
+// of their rows, and the first `count2` of them, unpatched, into one at dst2 (where given). Runs of 256 bytes
+// and more are gathered once into a buffer in the L1 cache and written from there with non-temporal stores
+// (stream_out): a rollout's result is not read again while it is written, so its lines are neither fetched
+// before being overwritten (as plain stores do) nor left to push the stage out of the cache. (Streamed row by
+// row instead, every 480-byte row would end in partial lines: slower than plain stores.)
+inline void put_runs(char* dst, char* dst2, const char* src, int64_t count, int64_t count2, int64_t src_stride,
+                     int64_t bytes, const std::vector<Patch>& patches) {
 #if defined(__SSE2__)
   alignas(64) static thread_local char bounce[16384];
   const int64_t per_pass = static_cast<int64_t>(sizeof(bounce)) / bytes;
   if (count * bytes >= 256 && bytes >= 16 && per_pass > 0) {
     for (int64_t k0 = 0; k0 < count; k0 += per_pass) {
-      const int64_t rows = std::min(per_pass, count - k0), len = rows * bytes;
+      const int64_t rows = std::min(per_pass, count - k0);
       for (int64_t k = 0; k < rows; ++k) std::memcpy(bounce + k * bytes, src + (k0 + k) * src_stride, bytes);
+      const int64_t rows2 = dst2 == nullptr ? 0 : std::max<int64_t>(0, std::min(rows, count2 - k0));
+      if (rows2 > 0) stream_out(dst2 + k0 * bytes, bounce, rows2 * bytes);
       for (const Patch& p : patches)
         if (p.first >= k0 && p.first < k0 + rows) std::memcpy(bounce + (p.first - k0) * bytes, p.second, bytes);
-      char* d = dst + k0 * bytes;
-      const int64_t head = std::min<int64_t>(len, (64 - (reinterpret_cast<uintptr_t>(d) & 63)) & 63);
-      std::memcpy(d, bounce, head);
-      int64_t i = head;
-      for (; i + 64 <= len; i += 64) {
-        const __m128i* in = reinterpret_cast<const __m128i*>(bounce + i);
-        __m128i* out = reinterpret_cast<__m128i*>(d + i);
-        _mm_stream_si128(out, _mm_loadu_si128(in));
-        _mm_stream_si128(out + 1, _mm_loadu_si128(in + 1));
-        _mm_stream_si128(out + 2, _mm_loadu_si128(in + 2));
-        _mm_stream_si128(out + 3, _mm_loadu_si128(in + 3));
-      }
-      std::memcpy(d + i, bounce + i, len - i);
+      stream_out(dst + k0 * bytes, bounce, rows * bytes);
     }
     return;
   }
 #endif
   copy_rows_plain(dst, src, count, src_stride, bytes);
+  if (dst2 != nullptr && count2 > 0) copy_rows_plain(dst2, src, std::min(count, count2), src_stride, bytes);
   for (const Patch& p : patches) copy_row(dst + p.first * bytes, p.second, bytes);
 }
 
@@ -741,7 +750,6 @@ void put_steps(const std::vector<torch::Tensor>& dsts, const std::vector<torch::
       TORCH_CHECK(kept_steps[e] >= t0 && kept_steps[e] < t0 + K && offset + bytes <= width[e],
                   "put_steps: a kept entry outside the steps or the packed rows");
     const char* in = static_cast<const char*>(src.data_ptr());
-    const std::vector<Patch> none;
     std::vector<Patch> patches;
     for (int64_t b = 0; b < B; ++b) {
       patches.clear();
@@ -749,8 +757,8 @@ void put_steps(const std::vector<torch::Tensor>& dsts, const std::vector<torch::
         const int64_t e = kept[p].first, c = kept[p].second;
         patches.emplace_back(kept_steps[e] - t0, values[e] + c * width[e] + offset);
       }
-      put_run(out + b * stride, in + b * bytes, K, B * bytes, bytes, patches);
-      if (K2 > 0) put_run(out2 + b * stride2, in + b * bytes, K2, B * bytes, bytes, none);
+      put_runs(out + b * stride, out2 == nullptr ? nullptr : out2 + b * stride2, in + b * bytes, K, K2, B * bytes,
+               bytes, patches);
     }
   }
 #if defined(__SSE2__)

@@ -156,6 +156,8 @@ class RolloutBuffers:
         # each slot's views, made once (a step asks for them three times)
         self.slots = [{key: buf[j] for key, buf in self.stage.items()} for j in range(self.K)]
         self.slot_roots = [{key: slot[key] for key in self.root_keys} for slot in self.slots]
+        self.slot_outputs = [list(slot.values()) for slot in self.slots]  # in the layout's (the kernel's) order
+        self.slot_metrics = [{key: slot[("metrics", key)] for key in METRIC_KEYS} for slot in self.slots]
         self.first_root = {key: buf[:, 0] for key, buf in self.root.items()}
         self.is_root = [key in self.root for key in self.stage]
         self.T, self.start, self.native = T, 0, native  # start: the first step the stage holds (a multiple of K)
@@ -239,6 +241,19 @@ class PolicyKeys:
         return {key: torch.stack([step[key] for step in self.steps], 1) for key in self.steps[0]}
 
 
+def _plain_leaves(td: TensorDict, prefix: Key, out: dict[Key, torch.Tensor]) -> bool:
+    """The leaves of ``td`` into ``out`` by full key, in ``items(True, True)``'s order, where every value is a
+    plain tensor or a plain ``TensorDict`` (False at anything else). Reads the tensordict's own dict
+    (``_tensordict``): the generic ``items`` walk, run on every step's root, cost ~40 µs per step."""
+    for key, val in td._tensordict.items():
+        kind = type(val)
+        if kind is torch.Tensor:
+            out[prefix + (key,)] = val
+        elif kind is not TensorDict or not _plain_leaves(val, prefix + (key,), out):
+            return False
+    return True
+
+
 def split_root(td: TensorDictBase, views: dict[Key, torch.Tensor], keys: list[Key] | None
                ) -> tuple[dict[Key, torch.Tensor], dict[Key, torch.Tensor]] | None:
     """The policy's leaves of the root ``td`` after the policy ran, and the environment's leaves it replaced
@@ -246,20 +261,22 @@ def split_root(td: TensorDictBase, views: dict[Key, torch.Tensor], keys: list[Ke
     ``None`` where the structure is not one the direct rollout handles: other leaf keys than ``keys`` (the
     first step's), leaves that are not plain tensors of batch ``[B]``."""
     B = td.batch_size[0]
+    found: dict[Key, torch.Tensor] = {}
+    if type(td) is not TensorDict or not _plain_leaves(td, (), found):
+        return None
     own: dict[Key, torch.Tensor] = {}
     replaced: dict[Key, torch.Tensor] = {}
     seen = 0
-    for key, val in td.items(True, True):
-        key = key if isinstance(key, tuple) else (key,)
+    for key, val in found.items():
         view = views.get(key)
         if view is None:
-            if type(val) is not torch.Tensor or val.dim() == 0 or val.shape[0] != B or val.device != td.device:
+            if val.dim() == 0 or val.shape[0] != B or val.device != td.device:
                 return None
             own[key] = val
         else:
             seen += 1
             if val is not view:
-                if type(val) is not torch.Tensor or val.shape != view.shape or val.dtype != view.dtype:
+                if val.shape != view.shape or val.dtype != view.dtype:
                     return None
                 replaced[key] = val
     if seen != len(views) or (keys is not None and list(own) != keys):
@@ -316,7 +333,7 @@ class DirectRollout:
             own.record(mine)
             if buffers.full(t):  # the stage holds K steps: into the result, before step t takes a slot
                 buffers.flush(t)
-            idx = self._step_into(env._action(root), buffers.next_views(t), buffers.finished[t % buffers.K])
+            idx = self._step_into(env._action(root), buffers, t)
             if t < T - 1:
                 views, carried = buffers.root_views(t + 1), self._reset_into(template, buffers, t, idx, own)
                 if isinstance(carried, TensorDictBase):  # a full reset gave an unusual structure
@@ -348,21 +365,21 @@ class DirectRollout:
         return self.env._pack(agents, {key: views[(key,)] for key in ("state", "done", "terminated", "truncated")},
                               {key: views[("metrics", key)] for key in METRIC_KEYS})
 
-    def _step_into(self, action: torch.Tensor, nxt: dict[Key, torch.Tensor], finished: torch.Tensor) -> torch.Tensor:
-        """One step, its outputs written into ``nxt`` (keyed as :data:`STEP_KEYS`); the running metrics then
-        are those views. Returns the indices of the environments it finished (a view of ``finished``, int64
-        [B], where the compiled kernel writes them)."""
-        env = self.env
+    def _step_into(self, action: torch.Tensor, buffers: RolloutBuffers, t: int) -> torch.Tensor:
+        """Step ``t``, its outputs written into its slot of the stage; the running metrics then are the slot's.
+        Returns the indices of the environments it finished (int64, in the slot's ``finished`` row)."""
+        env, j = self.env, t % buffers.K
         if env._native is not None:
-            count = env._native.step_into(action.view(env._agents_bs), env._metric, [nxt[key] for key in STEP_KEYS],
-                                          finished=finished)
-            env._metric = {key: nxt[("metrics", key)] for key in METRIC_KEYS}
-            return finished[:count]
+            count = env._native.step_into(action.view(env._agents_bs), env._metric, buffers.slot_outputs[j],
+                                          finished=buffers.finished[j])
+            env._metric = dict(buffers.slot_metrics[j])  # a dict of its own: the environment may rebind keys
+            return buffers.finished[j, :count]
         out = env._advance(action, None)
-        for key, val in zip(STEP_KEYS, [out[name] for name in OUTPUT_KEYS] + [env._metric[k] for k in METRIC_KEYS]):
-            nxt[key].copy_(val)
-        env._metric = {key: nxt[("metrics", key)] for key in METRIC_KEYS}
-        return nxt[("done",)].view(-1).nonzero().squeeze(-1)
+        outputs = [out[name] for name in OUTPUT_KEYS] + [env._metric[k] for k in METRIC_KEYS]
+        for dst, val in zip(buffers.slot_outputs[j], outputs):
+            dst.copy_(val)
+        env._metric = dict(buffers.slot_metrics[j])
+        return buffers.slots[j][("done",)].view(-1).nonzero().squeeze(-1)
 
     def _reset_into(self, template: TensorDict, buffers: RolloutBuffers, t: int, idx: torch.Tensor, own: PolicyKeys
                     ) -> dict[Key, torch.Tensor] | TensorDictBase:
