@@ -141,6 +141,13 @@ class Kernel {
     at::parallel_for(0, B, 64, [&](int64_t begin, int64_t end) {
       Scratch s(n, V);
       for (int64_t b = begin; b < end; ++b) {
+        // the output rows of the environment 8 ahead, fetched for writing: sixteen output streams (and the
+        // workspace's) are more than the hardware prefetcher follows, and a rollout's stage slot is cold
+        if (b + 8 < end)
+          for (size_t k = 0; k < o.size(); ++k) {
+            const char* row = o[k].at<char>(b + 8);
+            for (int64_t at = 0; at < o[k].row_bytes; at += 64) __builtin_prefetch(row + at, 1, 3);
+          }
         const int64_t stp = mi[7].at<int64_t>(b)[0] + 1;
         Step st = step_one(b, act + b * n, s, stp, mi[4].at<float>(b), mi[5].at<float>(b), o[12].at<float>(b),
                            o[13].at<float>(b));
