@@ -73,8 +73,13 @@ class Kernel {
                   &r_.minus_inv_max_steps};
     for (size_t k = 0; k < floats.size(); ++k) *f[k] = static_cast<float>(floats[k]);
     TORCH_CHECK(ws_.size() == 14, "native kernel: expected 14 workspace tensors");
-    for (auto& t : ws_) TORCH_CHECK(t.is_contiguous() && t.device().is_cpu(), "native kernel: workspace must be contiguous CPU");
-    B_ = ws_[0].size(-1);
+    // every table [..., B] with its rows S_ apart (envs/workspace.py, batch_stride) and dense otherwise
+    B_ = ws_[0].size(-1), S_ = ws_[0].stride(-2);
+    for (auto& t : ws_) {
+      bool ok = t.device().is_cpu() && t.dim() >= 2 && t.size(-1) == B_ && t.stride(-1) == 1 && t.stride(-2) == S_;
+      for (int64_t d = t.dim() - 3; d >= 0 && ok; --d) ok = t.stride(d) == t.stride(d + 1) * t.size(d + 1);
+      TORCH_CHECK(ok, "native kernel: workspace tables must be CPU [..., B] with their rows one stride apart");
+    }
     for (size_t k = 0; k < ws_.size(); ++k)
       ptr_.push_back(k == 8 ? nullptr : ws_[k].data_ptr<float>());
     wp_index_ = ws_[8].data_ptr<int64_t>();
@@ -298,8 +303,8 @@ class Kernel {
   float* pair_penalty() const { return ptr_[12]; }
   float* ws_state() const { return ptr_[13]; }  // [S, B]: only the obstacles' velocity rows are read
 
-  float& obj(int64_t row, int64_t ch, int64_t b) const { return objects()[(row * 4 + ch) * B_ + b]; }
-  float& nb(float* t, int64_t i, int64_t b) const { return t[i * B_ + b]; }
+  float& obj(int64_t row, int64_t ch, int64_t b) const { return objects()[(row * 4 + ch) * S_ + b]; }
+  float& nb(float* t, int64_t i, int64_t b) const { return t[i * S_ + b]; }
 
   // heading_unit and the UAVs' displacements at the current headings (prepare_headings)
   void headings_one(int64_t b) const {
@@ -307,7 +312,7 @@ class Kernel {
     for (int64_t i = 0; i < r_.n; ++i) {
       const float hp = nb(H, i, b);
       const float hx = std::cos(hp - r_.pi), hy = std::cos(hp - r_.three_half_pi);
-      HU[(i * 2) * B_ + b] = hx, HU[(i * 2 + 1) * B_ + b] = hy;
+      HU[(i * 2) * S_ + b] = hx, HU[(i * 2 + 1) * S_ + b] = hy;
       obj(i, 2, b) = hx * nb(SL, i, b), obj(i, 3, b) = hy * nb(SL, i, b);
     }
   }
@@ -371,7 +376,7 @@ class Kernel {
     // r_i: alignment of the flown direction with the target direction (or the path)
     float team = 0.0f, team_min = kInf;
     for (int64_t i = 0; i < n; ++i) {
-      const float hx = HU[(i * 2) * B_ + b], hy = HU[(i * 2 + 1) * B_ + b];
+      const float hx = HU[(i * 2) * S_ + b], hy = HU[(i * 2 + 1) * S_ + b];
       float ri;
       if (r_.reward_to_target) {
         const float tx = s.to_tx[i], ty = s.to_ty[i];
@@ -379,7 +384,7 @@ class Kernel {
         const float dot = tx * hx + ty * hy;
         ri = dot / norm;
       } else {
-        ri = hx * CW[(i * 4 + 2) * B_ + b] + hy * CW[(i * 4 + 3) * B_ + b];
+        ri = hx * CW[(i * 4 + 2) * S_ + b] + hy * CW[(i * 4 + 3) * S_ + b];
       }
       ri = nb(A, i, b) + ri * nb(ACT, i, b);  // arrived UAVs score 1
       const float abs_turn = std::fabs(s.turn[i]);
@@ -394,7 +399,7 @@ class Kernel {
     for (int64_t i = 0; i < n; ++i) {
       const int64_t p = i * V + K;
       const bool near = s.d2t[i] <= r_.target_r2;
-      const float past = s.rx[p] * CW[(i * 4 + 2) * B_ + b] + s.ry[p] * CW[(i * 4 + 3) * B_ + b];
+      const float past = s.rx[p] * CW[(i * 4 + 2) * S_ + b] + s.ry[p] * CW[(i * 4 + 3) * S_ + b];
       s.reached[i] = nb(ACT, i, b) > 0.0f && (near || (past <= 0.0f && nb(WNL, i, b) > 0.0f));
     }
     for (int64_t row = 0; row < V + n; ++row) {  // move
@@ -404,15 +409,15 @@ class Kernel {
     for (int64_t i = 0; i < n; ++i) {
       if (!s.reached[i]) continue;
       if (nb(WNL, i, b) > 0.0f) {
-        WPI[i * B_ + b] += 1;
+        WPI[i * S_ + b] += 1;
       } else {  // the final target: the UAV hovers and leaves the checks
         nb(A, i, b) = 1.0f, nb(ACT, i, b) = 0.0f, nb(TS, i, b) = 0.0f, nb(SL, i, b) = 0.0f;
         nb(P, i, b) = 0.0f, nb(PP, i, b) = kInf;
       }
-      const int64_t w = WPI[i * B_ + b];
+      const int64_t w = WPI[i * S_ + b];
       nb(WNL, i, b) = w < r_.W - 1 ? 1.0f : 0.0f;
-      for (int64_t ch = 0; ch < 4; ++ch) CW[(i * 4 + ch) * B_ + b] = waypoints()[((i * r_.W + w) * 4 + ch) * B_ + b];
-      obj(V + i, 0, b) = CW[(i * 4) * B_ + b], obj(V + i, 1, b) = CW[(i * 4 + 1) * B_ + b];
+      for (int64_t ch = 0; ch < 4; ++ch) CW[(i * 4 + ch) * S_ + b] = waypoints()[((i * r_.W + w) * 4 + ch) * S_ + b];
+      obj(V + i, 0, b) = CW[(i * 4) * S_ + b], obj(V + i, 1, b) = CW[(i * 4 + 1) * S_ + b];
     }
     // success, the other terms of the team reward, the end of the episode
     bool all_arrived = true, left = false;
@@ -445,13 +450,13 @@ class Kernel {
     const int64_t n = r_.n, m = r_.m, V = r_.n + r_.m, K = V - 1;
     float *HU = heading_unit(), *ACT = active(), *CW = current_wp(), *P = present();
     for (int64_t i = 0; i < n; ++i) {
-      const float hx = HU[(i * 2) * B_ + b], hy = HU[(i * 2 + 1) * B_ + b], act = nb(ACT, i, b);
+      const float hx = HU[(i * 2) * S_ + b], hy = HU[(i * 2 + 1) * S_ + b], act = nb(ACT, i, b);
       const float px = obj(i, 0, b) * r_.inv_w, py = obj(i, 1, b) * r_.inv_l;
       const float vx = hx * act, vy = hy * act;
       const float tx = obj(V + i, 0, b) * r_.inv_w, ty = obj(V + i, 1, b) * r_.inv_l;
       float* row = obs + i * V * 8;
       row[0] = px, row[1] = py, row[2] = vx, row[3] = vy, row[4] = tx - px, row[5] = ty - py;
-      row[6] = CW[(i * 4 + 2) * B_ + b], row[7] = CW[(i * 4 + 3) * B_ + b];
+      row[6] = CW[(i * 4 + 2) * S_ + b], row[7] = CW[(i * 4 + 3) * S_ + b];
       vis[i * V] = true;
       state[2 * i] = px, state[2 * i + 1] = py;
       state[2 * n + 2 * i] = vx, state[2 * n + 2 * i + 1] = vy;
@@ -475,7 +480,7 @@ class Kernel {
       state[6 * n + 2 * k] = obj(n + k, 0, b) * r_.inv_w, state[6 * n + 2 * k + 1] = obj(n + k, 1, b) * r_.inv_l;
     }
     const float* ST = ws_state();
-    for (int64_t k = 6 * n + 2 * m; k < 6 * n + 4 * m; ++k) state[k] = ST[k * B_ + b];
+    for (int64_t k = 6 * n + 2 * m; k < 6 * n + 4 * m; ++k) state[k] = ST[k * S_ + b];
     if (r_.observe_time) state[6 * n + 4 * m] = static_cast<float>(stp) * r_.minus_inv_max_steps + 1.0f;
   }
 
@@ -483,7 +488,7 @@ class Kernel {
   std::vector<torch::Tensor> ws_;
   std::vector<float*> ptr_;
   int64_t* wp_index_ = nullptr;
-  int64_t B_ = 0;
+  int64_t B_ = 0, S_ = 0;  // environments, and the distance between a table's rows
   std::vector<int64_t> columns_;
 };
 

@@ -7,7 +7,9 @@ for a transposed, batch-first view of the tensor of the same name. Masks are flo
 tensors: on the CPU, reading bool tensors in ``where``/``masked_fill``/bool→float
 conversions is an order of magnitude slower than float arithmetic. Constants are 0-dim
 tensors: an operation with a Python number wraps and converts it on every call, which at
-small batch sizes costs more than the operation itself.
+small batch sizes costs more than the operation itself. At B = 256, 512, 1024, ... a table's rows
+lie :func:`batch_stride` apart instead of B (each table a ``[..., :B]`` view of ``[..., B + 16]``
+memory), so that one environment's numbers do not all share one offset within their pages.
 """
 from __future__ import annotations
 
@@ -16,6 +18,15 @@ import math
 import torch
 
 from .rules import TaskRules
+
+
+def batch_stride(B: int) -> int:
+    """The distance between a table's rows: B, or B + 16 where 4·B bytes is a multiple of 1 KB (B = 256,
+    512, 1024, ...). Rows a multiple of 4 KB apart put every number of an environment at the same offset in
+    its page, and a read behind a write at the same offset in another page stalls until the write is done
+    (4K aliasing): the compiled step took 15 % longer per environment at B = 1024 and 2048 than at 1000,
+    1040 and 2000."""
+    return B + 16 if B >= 256 and B % 256 == 0 else B
 
 
 def observation_rows(n: int, V: int) -> torch.Tensor:
@@ -38,7 +49,15 @@ class Workspace:
         self.batch, self.n_objects, self.n_waypoints = B, V, W
         self.dt, self.uav_speed = rules.dt, rules.uav_speed
         f32 = dict(dtype=torch.float32, device=device)
-        z = lambda *s: torch.zeros(*s, **f32)  # noqa: E731
+        self.stride = stride = batch_stride(B)
+
+        def table(fill: float, *shape: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+            """A table [..., B] (its rows ``stride`` apart, :func:`batch_stride`) filled with ``fill``."""
+            if len(shape) < 2 or stride == B:
+                return torch.full(shape, fill, dtype=dtype, device=device)
+            return torch.full((*shape[:-1], stride), fill, dtype=dtype, device=device)[..., :B]
+
+        z = lambda *s: table(0.0, *s)  # noqa: E731
         speed_dt = rules.uav_speed * rules.dt
         consts = dict(
             max_turn=rules.max_turn, speed_dt=speed_dt, inv_speed_dt=1.0 / speed_dt,
@@ -66,22 +85,22 @@ class Workspace:
         self.heading_plus_pi_nb = self.heading_plus_pi.view(n, B)
         self.start = z(n, 2, B)
         self.waypoints = z(n, W, 4, B)  # waypoint x, y and unit direction of the segment ending there
-        self.wp_index = torch.zeros(n, B, dtype=torch.long, device=device)
+        self.wp_index = table(0, n, B, dtype=torch.long)
         self.wp_index_gather = self.wp_index.view(n, 1, 1, B).expand(n, 1, 4, B)
         self.current_wp = z(n, 1, 4, B)  # current waypoint (x, y, ux, uy)
         self.current_wp_xy, self.path_dir = self.current_wp[:, 0, :2], self.current_wp[:, 0, 2:]
         self.wp_not_last = z(n, B)  # 1: the current waypoint is an intermediate one
         self.arrived = z(n, B)  # 1: arrived
-        self.active = torch.ones(n, B, **f32)  # 1 − arrived
+        self.active = table(1.0, n, B)  # 1 − arrived
         self.active_3d = self.active.unsqueeze(1)
         self.turn_scale = z(n, B)  # max_turn · active
         self.step_length = z(n, 1, B)  # speed · dt · active (· speed_scale once set)
         # per-UAV factor on the step length, 1 unless set through ``uav_speed_scale`` (hand-built
         # scenarios whose UAVs fly different speeds); the flag keeps the default path untouched
-        self.speed_scale = torch.ones(n, 1, B, **f32)
+        self.speed_scale = table(1.0, n, 1, B)
         self.speed_scaled = False
         self.step_length_t = self.step_length.view(n, B).t()
-        self.present = torch.ones(V, B, **f32)  # sensed at all (arrived UAVs are not)
+        self.present = table(1.0, V, B)  # sensed at all (arrived UAVs are not)
         self.present_uav = self.present[:n]
         self.pair_penalty = z(V, B)  # +inf for arrived UAVs: their pairs leave the checks
         self.pair_penalty_uav, self.pair_penalty_ego = self.pair_penalty[:n], self.pair_penalty[:n].unsqueeze(0)
@@ -109,15 +128,15 @@ class Workspace:
         self.rel_disp_others = self.pairs[:K, :, 2:]
         # region `products` [V, n, 2, 2, B]: products → dot products → τ; then the closest-approach
         # vectors → squared swept distances; in the observation the visibility temporaries
-        flat = z(max(4 * V, 5 * K) * n * B)
-        self.products = flat[: 4 * V * n * B].view(V, n, 2, 2, B)
+        flat = z(max(4 * V, 5 * K) * n, B)
+        self.products = flat[: 4 * V * n].view(V, n, 2, 2, B)
         self.products_x, self.products_y = self.products[:, :, :, 0], self.products[:, :, :, 1]
         self.tau, self.disp_sq = self.products[:, :, 0, 0], self.products[:, :, 1, 0]  # rel·rm → τ, rm·rm
         self.tau_b = self.tau.unsqueeze(2)
         self.closest = self.products[:, :, :, 1]  # closest-approach vectors (x, y)
         self.closest_x, self.closest_y = self.products[:, :, 0, 1], self.products[:, :, 1, 1]  # → squared distances
         self.dist2_others, self.dist2_target = self.closest_x[:K], self.closest_x[K]
-        kn = K * n * B
+        kn = K * n
         self.sq_others = flat[: 2 * kn].view(K, n, 2, B)
         self.sq_others_x, self.sq_others_y = self.sq_others[:, :, 0], self.sq_others[:, :, 1]
         self.dist2_now, self.bearing_dot, self.fov_bound = (flat[(2 + i) * kn: (3 + i) * kn].view(K, n, B) for i in range(3))
@@ -130,7 +149,7 @@ class Workspace:
         self.in_fov, self.present_others, self.pos_weight, self.vel_weight = self.masks[0], self.masks[1], self.masks[2], self.masks[3]
         self.present_others_rows = self.present_others.view(K * n, B)
         self.pos_weight_b, self.vel_weight_b = self.pos_weight.unsqueeze(2), self.vel_weight.unsqueeze(2)
-        self.min_dist2 = torch.full((2, B), float("inf"), **f32)  # UAV–UAV, UAV–obstacle
+        self.min_dist2 = table(float("inf"), 2, B)  # UAV–UAV, UAV–obstacle
         self.min_dist2_uu, self.min_dist2_uo = self.min_dist2[0], self.min_dist2[1]
         self.min_dist = z(2, B)
         self.min_dist_uu, self.min_dist_uo = self.min_dist[0], self.min_dist[1]
