@@ -279,3 +279,39 @@ def test_direct_rollout_refuses_a_non_finite_action(backend, request, monkeypatc
     with pytest.raises(ValueError, match=r"action contains NaN or inf; allowed: finite values in \[-1, 1\]"):
         env.rollout(10, policy, auto_reset=True, break_when_any_done=False)
     assert len(seen) == 5 and torch.equal(env._ws.uav_xy, seen[-1])
+
+
+@pytest.mark.parametrize("K, T, t0", [(5, 12, 3), (2, 7, 0), (4, 4, 0)])
+def test_compiled_step_flush_equals_torch_copies(K, T, t0, native_toolchain):
+    """``put_steps`` and ``pack_rows`` compiled against their torch versions (``native=None``): rows of 1 to
+    480 bytes and more, both destinations (the second clamped at T), kept rows put back (several steps, in
+    any order of rows)."""
+    from code_torchrl.envs.native import pack_rows, put_steps
+
+    gen = torch.Generator().manual_seed(K * 100 + T)
+    B = 9
+    shapes = [((3, 5, 4, 2), torch.float32), ((1,), torch.bool), ((3,), torch.float32), ((), torch.int64),
+              ((15,), torch.bool), ((26,), torch.float32), ((40, 8), torch.float32)]
+
+    def data(shape, dtype):
+        x = torch.rand(shape, generator=gen) * 10
+        return x > 5 if dtype is torch.bool else x.to(dtype)
+
+    srcs = [data((K, B, *shape), dtype) for shape, dtype in shapes]
+    marked = [True, True, False, True, True, False, True]
+    kept_steps = [t0, t0 + K - 1] if K > 1 else [t0]
+    kept = []
+    for step in kept_steps:
+        idx = torch.randperm(B, generator=gen)[:4]
+        rows = [data((B, *shape), dtype) for (shape, dtype), mark in zip(shapes, marked) if mark]
+        kept.append((step, idx, rows))
+    results = []
+    for native in (NativeKernel, None):
+        dsts = [torch.zeros((B, T, *shape), dtype=dtype) for shape, dtype in shapes]
+        also = [torch.zeros((B, T, *shape), dtype=dtype) if i % 3 else None for i, (shape, dtype) in enumerate(shapes)]
+        entries = [(step, idx, pack_rows(native, rows, idx)) for step, idx, rows in kept]
+        put_steps(native, dsts, srcs, t0, also, t0 + 1, entries, marked)
+        results.append(dsts + [a for a in also if a is not None] + [e[2] for e in entries])
+    for a, b in zip(*results):
+        assert a.dtype == b.dtype and torch.equal(a, b)
+    assert results[0][0][:, t0].ne(0).any()  # something was written
