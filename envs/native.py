@@ -159,14 +159,13 @@ class NativeKernel:
         return outputs, dict(zip(METRIC_KEYS, out[8:]))
 
     def step_into(self, action: torch.Tensor, metric: dict[str, torch.Tensor], outs: list[torch.Tensor],
-                  also: list[torch.Tensor | None] | None = None, finished: torch.Tensor | None = None) -> int:
+                  finished: torch.Tensor | None = None) -> int:
         """:meth:`step` written into ``outs`` (the outputs, then the new metrics, in :meth:`step`'s order:
-        ``OUTPUT_KEYS``) and, where ``also`` names a tensor, into that one too; [B, ...] tensors whose rows
-        are contiguous at any row stride (time slices of a rollout's [B, T, ...] buffers). Returns how many
-        environments the step finished, their indices in ``finished`` (int64 [B]) where given; a
-        ``ValueError``, with nothing changed, where an action is not finite."""
+        ``OUTPUT_KEYS``): [B, ...] tensors whose rows are contiguous at any row stride (a slot of a rollout's
+        stage). Returns how many environments the step finished, their indices in ``finished`` (int64 [B])
+        where given; a ``ValueError``, with nothing changed, where an action is not finite."""
         count = self._kernel.step_into(action.to(torch.float32).contiguous(), [metric[k] for k in METRIC_KEYS],
-                                       outs, also or [], finished)
+                                       outs, finished)
         if count < 0:
             raise ValueError(NON_FINITE_ACTION)
         return count

@@ -46,9 +46,8 @@ inline float remainder(float a, float b) {
   return mod;
 }
 
-// memcpy of one row, the common small sizes (a flag, a scalar, a UAV's values) as fixed-size copies: a
-// step copies some sixteen rows per environment, most of a few bytes, where a call of memcpy costs more
-// than the copy
+// memcpy of one row, the common small sizes (a flag, a scalar, a UAV's values) as fixed-size copies: most
+// rows an environment's outputs are copied in are a few bytes, where a call of memcpy costs more than the copy
 inline void copy_row(char* dst, const char* src, int64_t bytes) {
   switch (bytes) {
     case 1: *dst = *src; break;
@@ -104,19 +103,16 @@ class Kernel {
       outs.push_back(torch::empty(shape.first, torch::TensorOptions().dtype(shape.second)));
       dest.emplace_back(outs.back());
     }
-    TORCH_CHECK(step_into(action, metric, dest, {}, c10::nullopt) >= 0, "native kernel: action contains NaN or inf");
+    TORCH_CHECK(step_into(action, metric, dest, c10::nullopt) >= 0, "native kernel: action contains NaN or inf");
     return outs;
   }
 
-  // The same step, written into the given outputs (in step's order) instead of fresh tensors, and,
-  // where `also` names a tensor for an output, into that one as well. Each output and metric is
-  // [B, ...] with contiguous rows at any row stride (a time slice [:, t] of a [B, T, ...] buffer), so
-  // a rollout's step lands straight in its buffers: its "next" slice t and its root slice t + 1.
+  // The same step, written into the given outputs (in step's order) instead of fresh tensors. Each
+  // output and metric is [B, ...] with contiguous rows at any row stride (a slot of a rollout's stage).
   // Returns the number of environments the step finished (done), their indices in `finished` where given
   // (int64 [B], ascending); -1, with nothing changed, where an action is NaN or infinite.
   int64_t step_into(const torch::Tensor& action, const std::vector<torch::Tensor>& metric,
                     const std::vector<c10::optional<torch::Tensor>>& outs,
-                    const std::vector<c10::optional<torch::Tensor>>& also,
                     const c10::optional<torch::Tensor>& finished) {
     const int64_t B = B_, n = r_.n, V = r_.n + r_.m;
     TORCH_CHECK(action.dtype() == torch::kFloat32 && action.is_contiguous() && action.numel() == B * n,
@@ -130,14 +126,12 @@ class Kernel {
         if (!std::isfinite(a[k])) return -1;
     }
     const auto shapes = output_shapes();
-    TORCH_CHECK(metric.size() == 8 && outs.size() == shapes.size() && (also.empty() || also.size() == shapes.size()),
+    TORCH_CHECK(metric.size() == 8 && outs.size() == shapes.size(),
                 "native kernel: expected 8 metrics and 16 outputs");
-    std::vector<Rows> o, extra;
+    std::vector<Rows> o;
     for (size_t k = 0; k < shapes.size(); ++k) {
       TORCH_CHECK(outs[k].has_value(), "native kernel: every output must be given");
       o.push_back(rows_of(*outs[k], shapes[k]));
-      if (!also.empty() && also[k].has_value()) extra.push_back(rows_of(*also[k], shapes[k]));
-      else extra.push_back(Rows{});
     }
     const auto ms = metric_shapes();
     std::vector<Rows> mi;
@@ -167,8 +161,6 @@ class Kernel {
         o[14].at<float>(b)[0] = mi[6].at<float>(b)[0] + team;
         o[15].at<int64_t>(b)[0] = stp;
         observe_one(b, s, stp, o[0].at<float>(b), o[1].at<bool>(b), o[2].at<float>(b));
-        for (size_t k = 0; k < extra.size(); ++k)  // the second copy, from the row just written (in cache)
-          if (extra[k].ptr != nullptr) copy_row(extra[k].at<char>(b), o[k].at<char>(b), o[k].row_bytes);
       }
     });
     int64_t count = 0;
@@ -794,7 +786,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
       .def(pybind11::init<std::vector<int64_t>, std::vector<double>, std::vector<torch::Tensor>>())
       .def("step", &Kernel::step)
       .def("step_into", &Kernel::step_into, pybind11::arg("action"), pybind11::arg("metric"), pybind11::arg("outs"),
-           pybind11::arg("also") = std::vector<c10::optional<torch::Tensor>>{},
            pybind11::arg("finished") = pybind11::none())
       .def("observe_into", &Kernel::observe_into, pybind11::arg("steps"), pybind11::arg("idx"), pybind11::arg("outs"),
            pybind11::arg("compact") = false)
