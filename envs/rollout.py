@@ -379,7 +379,7 @@ class DirectRollout:
         for dst, val in zip(buffers.slot_outputs[j], outputs):
             dst.copy_(val)
         env._metric = dict(buffers.slot_metrics[j])
-        return buffers.slots[j][("done",)].view(-1).nonzero().squeeze(-1)
+        return buffers.next_views(t)[("done",)].view(-1).nonzero().squeeze(-1)
 
     def _reset_into(self, template: TensorDict, buffers: RolloutBuffers, t: int, idx: torch.Tensor, own: PolicyKeys
                     ) -> dict[Key, torch.Tensor] | TensorDictBase:
