@@ -46,17 +46,27 @@ inline float remainder(float a, float b) {
   return mod;
 }
 
-// memcpy of one row, the common small sizes (a flag, a scalar, a UAV's values) as fixed-size copies: most
-// rows an environment's outputs are copied in are a few bytes, where a call of memcpy costs more than the copy
-inline void copy_row(char* dst, const char* src, int64_t bytes) {
+// `count` rows of `bytes` each, `src_stride` apart, into one contiguous run at dst; the common small sizes (a
+// flag, a scalar, a UAV's values) as fixed-size copies: most rows an environment's outputs are copied in are
+// a few bytes, where a call of memcpy costs more than the copy
+template <int64_t N>
+inline void copy_rows(char* dst, const char* src, int64_t count, int64_t src_stride) {
+  for (int64_t k = 0; k < count; ++k) std::memcpy(dst + k * N, src + k * src_stride, N);
+}
+
+inline void copy_rows_plain(char* dst, const char* src, int64_t count, int64_t src_stride, int64_t bytes) {
   switch (bytes) {
-    case 1: *dst = *src; break;
-    case 4: std::memcpy(dst, src, 4); break;
-    case 8: std::memcpy(dst, src, 8); break;
-    case 12: std::memcpy(dst, src, 12); break;
-    default: std::memcpy(dst, src, bytes);
+    case 1: copy_rows<1>(dst, src, count, src_stride); break;
+    case 4: copy_rows<4>(dst, src, count, src_stride); break;
+    case 8: copy_rows<8>(dst, src, count, src_stride); break;
+    case 12: copy_rows<12>(dst, src, count, src_stride); break;
+    default:
+      for (int64_t k = 0; k < count; ++k) std::memcpy(dst + k * bytes, src + k * src_stride, bytes);
   }
 }
+
+// one row of `bytes`
+inline void copy_row(char* dst, const char* src, int64_t bytes) { copy_rows_plain(dst, src, 1, 0, bytes); }
 
 class Kernel {
  public:
@@ -98,12 +108,9 @@ class Kernel {
   // then the new metrics (fresh tensors).
   std::vector<torch::Tensor> step(const torch::Tensor& action, const std::vector<torch::Tensor>& metric) {
     std::vector<torch::Tensor> outs;
-    std::vector<c10::optional<torch::Tensor>> dest;
-    for (const auto& shape : output_shapes()) {
+    for (const auto& shape : output_shapes())
       outs.push_back(torch::empty(shape.first, torch::TensorOptions().dtype(shape.second)));
-      dest.emplace_back(outs.back());
-    }
-    TORCH_CHECK(step_into(action, metric, dest, c10::nullopt) >= 0, "native kernel: action contains NaN or inf");
+    TORCH_CHECK(step_into(action, metric, outs, c10::nullopt) >= 0, "native kernel: action contains NaN or inf");
     return outs;
   }
 
@@ -112,8 +119,7 @@ class Kernel {
   // Returns the number of environments the step finished (done), their indices in `finished` where given
   // (int64 [B], ascending); -1, with nothing changed, where an action is NaN or infinite.
   int64_t step_into(const torch::Tensor& action, const std::vector<torch::Tensor>& metric,
-                    const std::vector<c10::optional<torch::Tensor>>& outs,
-                    const c10::optional<torch::Tensor>& finished) {
+                    const std::vector<torch::Tensor>& outs, const c10::optional<torch::Tensor>& finished) {
     const int64_t B = B_, n = r_.n, V = r_.n + r_.m;
     TORCH_CHECK(action.dtype() == torch::kFloat32 && action.is_contiguous() && action.numel() == B * n,
                 "native kernel: action must be a contiguous float32 [B, n]");
@@ -129,10 +135,7 @@ class Kernel {
     TORCH_CHECK(metric.size() == 8 && outs.size() == shapes.size(),
                 "native kernel: expected 8 metrics and 16 outputs");
     std::vector<Rows> o;
-    for (size_t k = 0; k < shapes.size(); ++k) {
-      TORCH_CHECK(outs[k].has_value(), "native kernel: every output must be given");
-      o.push_back(rows_of(*outs[k], shapes[k]));
-    }
+    for (size_t k = 0; k < shapes.size(); ++k) o.push_back(rows_of(outs[k], shapes[k]));
     const auto ms = metric_shapes();
     std::vector<Rows> mi;
     for (size_t k = 0; k < ms.size(); ++k) mi.push_back(rows_of(metric[k], ms[k]));
@@ -605,24 +608,10 @@ void fill_columns(const std::vector<torch::Tensor>& dsts, const std::vector<doub
   }
 }
 
-template <int64_t N>
-inline void copy_rows(char* dst, const char* src, int64_t count, int64_t src_stride) {
-  for (int64_t k = 0; k < count; ++k) std::memcpy(dst + k * N, src + k * src_stride, N);
-}
 
 // a row to put at position `k` of a run instead of the source's: (k, its bytes)
 using Patch = std::pair<int64_t, const char*>;
 
-inline void copy_rows_plain(char* dst, const char* src, int64_t count, int64_t src_stride, int64_t bytes) {
-  switch (bytes) {  // the common row sizes as fixed-size copies (a flag, a scalar, a UAV's values)
-    case 1: copy_rows<1>(dst, src, count, src_stride); break;
-    case 4: copy_rows<4>(dst, src, count, src_stride); break;
-    case 8: copy_rows<8>(dst, src, count, src_stride); break;
-    case 12: copy_rows<12>(dst, src, count, src_stride); break;
-    default:
-      for (int64_t k = 0; k < count; ++k) std::memcpy(dst + k * bytes, src + k * src_stride, bytes);
-  }
-}
 
 #if defined(__SSE2__)
 // `len` bytes from `buf` to `dst`: non-temporal stores on the whole 64-byte lines, regular ones at the two ends

@@ -294,9 +294,9 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
     ) -> TensorDictBase:
         """TorchRL's ``EnvBase.rollout``. With auto-reset and no early stop (``auto_reset=True,
         break_when_any_done=False``) and nothing else asked of it (:meth:`DirectRollout.applies
-        <code_torchrl.envs.rollout.DirectRollout.applies>`), each step is written straight into the result's
-        ``[B, T]`` buffers (:mod:`code_torchrl.envs.rollout`): the same tensordict, tensor for tensor, without
-        a per-step copy and the stacking at the end."""
+        <code_torchrl.envs.rollout.DirectRollout.applies>`), each step is written into a time-major stage that
+        is flushed into the result's ``[B, T]`` buffers every few steps (:mod:`code_torchrl.envs.rollout`): the
+        same tensordict, tensor for tensor, without a per-step copy and the stacking at the end."""
         args = {key: val for key, val in locals().items() if key not in ("self", "__class__")}
         if not DirectRollout.applies(self, args):
             return super().rollout(**args)

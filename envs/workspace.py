@@ -49,7 +49,7 @@ class Workspace:
         self.batch, self.n_objects, self.n_waypoints = B, V, W
         self.dt, self.uav_speed = rules.dt, rules.uav_speed
         f32 = dict(dtype=torch.float32, device=device)
-        self.stride = stride = batch_stride(B)
+        stride = batch_stride(B)
 
         def table(fill: float, *shape: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
             """A table [..., B] (its rows ``stride`` apart, :func:`batch_stride`) filled with ``fill``."""
