@@ -17,7 +17,7 @@ over the UAVs; also with turns over 1° and over 5° only) and planning time per
 ran the PSO in it, over calls with any). Runs are grouped v = 0–4 and v = 5–10, as in
 issue 15, next to the numbers of the authors' MATLAB code from that issue (GNU Octave
 7.3, 3 runs per speed; 1.2–1.4 s per avoiding UAV) and of one run per speed of their
-script under Octave (``bench/e2coop_octave_phases.py``; docs/results.md).
+script under Octave (``bench/e2coop_octave_phases.py``; docs/results/e2coop.md).
 
 A variant is ``authors`` or ``project`` optionally followed by ``:key=value,...`` planner
 options, e.g. ``project:collision_weight=0`` or ``authors:pso=adaptive``.
@@ -50,7 +50,7 @@ AUTHORS_REFERENCE = {  # issue 15: the authors' code under GNU Octave 7.3, 3 run
     "0–4": {"energy": "7.5 ± 0.4", "u2o": "17.9 (min 16.75)", "u2u": "31.8", "collisions": "0 / 15",
             "reversals": "5 (v = 0)", "planning_ms": "1200–1400"},
 }
-# the authors' script under GNU Octave, 1 run per speed, by bench/e2coop_octave_phases.py (docs/results.md)
+# the authors' script under GNU Octave, 1 run per speed, by bench/e2coop_octave_phases.py (docs/results/e2coop.md)
 AUTHORS_OCTAVE = {
     "5–10": {"energy": "10.9 ± 1.3", "phases": "9.4 / 1.5", "u2o": "17.9 (min 14.11)", "u2o_ends": "18.4 (min 14.12)",
              "reversals": "4–9 (mean 5.5; 4–7; 4–6)", "over_6": "1 / 6", "reversals_phases": "5.5, 9"},

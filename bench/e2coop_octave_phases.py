@@ -4,7 +4,7 @@
 
 The logs come from a scratch copy of ``runmeE2Coop.m`` (github sunningshore/E2Coop, no
 licence: not part of this repository) run under GNU Octave; the edits are listed in
-docs/results.md ("E2Coop on its authors' own test", per phase). ``LOG.csv`` has one row per
+docs/results/e2coop.md ("Per speed, against the authors' script"). ``LOG.csv`` has one row per
 step and UAV (``ep,v,t,uav,avoiding,stop,state_after,x,y,plan_s``: step-end position,
 the script's pass indicator after the step), ``LOG.csv.traj`` the 100 samples of every
 flown arc. Energy as ``bench/e2coop_authors.py`` counts it: Σ|Δheading| of the step-end

@@ -50,7 +50,7 @@ class EnvConfig:
     reward_direction: str = "target"
     # "terminate": leaving the arena is a failed mission. As a truncation, TD targets
     # bootstrap through the exit as if the mission went on, and policies learn to fly out
-    # past their targets (docs/results.md); the environment class keeps "truncate".
+    # past their targets (docs/results/ablations.md); the environment class keeps "truncate".
     leave_arena: str = "terminate"
     # the objective (docs/environment.md, "Rewards"); the class defaults are the paper's
     timeout: str = "truncate"
@@ -59,7 +59,7 @@ class EnvConfig:
     observe_time: bool = False
     r_collide: float = -10.0
     r_target: float = 10.0
-    # team reward on the step a UAV leaves the arena; 0 as in the paper (see docs/results.md,
+    # team reward on the step a UAV leaves the arena; 0 as in the paper (see docs/results/history.md,
     # "Beyond the paper", for what it changes on 5U3O and 8U4O)
     r_exit: float = 0.0
     formation_spacing: float = 30.0
@@ -74,7 +74,7 @@ class EnvConfig:
 
 @dataclass
 class TrainConfig:
-    episodes: int = 3000  # CoDe reaches 95 % success on 2U1O within it (docs/results.md)
+    episodes: int = 3000  # CoDe reaches 95 % success on 2U1O within it (docs/results/history.md)
     num_envs: int = 16
     warmup_episodes: int = 64
     eval_every: int = 500
@@ -95,7 +95,7 @@ class TrainConfig:
     # sweeps measuring the wall time to a success level stop paying once it is reached
     stop_at_success: float = 0.0
     # metres added to env.d_obs and env.d_v2v in the training episodes only: validation and
-    # test keep the task's distances (docs/results.md, "A safety margin in training")
+    # test keep the task's distances (docs/results/mission-objective.md, the safety-margin pilot)
     safety_margin: float = 0.0
     # the policies fly through models.OneStepShield (collection, validation and test): each UAV's
     # action is replaced when its next step would come within the safety distance + shield_buffer

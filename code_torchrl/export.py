@@ -9,7 +9,7 @@ and a zero hidden state at the start of an episode. The exported graph is exactl
 actor's feature map (if any: ``EgoFrameFeatures``, or the ``SetEncoder`` of
 ``algo.actor_encoder=set``) followed by ``GRUActorNet.step`` (encoder → one GRU step → head → tanh), and for a run trained through the one-step safety
 shield (``train.shield=true``, as ``+preset=3u2o``) the shield after it: such an actor leans on
-the shield and flies poorly alone (docs/results.md), so the shield goes where the actor goes
+the shield and flies poorly alone (docs/results/final-configuration.md), so the shield goes where the actor goes
 unless ``--no-shield`` says otherwise. It holds no episode logic. ``export.json`` beside the
 files says what the graph holds.
 

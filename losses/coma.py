@@ -52,7 +52,7 @@ class ComaLoss(EpisodeLoss):
       before each use: while the young policy is above the target, an unbounded ``alpha`` would
       fall for as many steps as it then needs to climb back once the policy collapses). Pymarl's
       COMA has no entropy term; this keeps a categorical policy trained on small on-policy batches
-      from collapsing onto one bin before its critic can tell the bins apart (docs/results.md).
+      from collapsing onto one bin before its critic can tell the bins apart (docs/results/comparisons.md).
 
     Train it on-policy: each collected batch once, right after it is collected.
 

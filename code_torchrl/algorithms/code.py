@@ -23,7 +23,7 @@ class CoDeConfig(MADDPGConfig):
 
     name: str = "code"
     baseline: str = "counterfactual"
-    # "stochastic": Gaussian policy gradient on the replayed actions (docs/results.md compares it with dpg);
+    # "stochastic": Gaussian policy gradient on the replayed actions (docs/results/history.md compares it with dpg);
     # "on_policy": Lemma 1 as stated, on actions drawn from the current Gaussian policy at update time
     actor_update: str = "dpg"
     num_samples: int = 10

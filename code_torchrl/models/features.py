@@ -16,7 +16,7 @@ class EgoFrameFeatures(nn.Module):
     """Observation ``[*, V, 4, 2]`` in the UAV's own heading frame, plus the way to its target.
 
     Turning toward a target from world-frame vectors is an ``atan2`` that a small ReLU
-    network fits poorly (docs/results.md). Every vector except the ego's absolute position
+    network fits poorly (docs/results/ablations.md). Every vector except the ego's absolute position
     is rotated by minus the ego heading (read from the ego velocity row); the unit
     direction to the target and its distance are appended. An arrived UAV (zero velocity)
     keeps the world frame. Output: ``[*, V * 8 + 3]``.
@@ -111,7 +111,7 @@ class StepMarginFeatures(nn.Module):
     negative = collision) as ``clamp(margin / scale, -1, 1)`` and ``sigmoid(margin / width)``.
     A collision is a cliff in ``(s, a)``: the team reward falls by ``r_collide`` when a swept
     distance crosses the safety distance, which a ReLU critic on raw positions smooths over
-    (docs/results.md, the critic's Q on colliding steps). Here the cliff is a threshold on one
+    (docs/results/mission-objective.md, the critic's Q on colliding steps). Here the cliff is a threshold on one
     input; the sigmoid makes it sharp, the clamped margin keeps a slope beyond it. A masked
     action (the counterfactual baselines') counts as flying straight.
     """

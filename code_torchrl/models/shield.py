@@ -2,7 +2,7 @@
 
 The trained actors collide where the critic's value falls off a cliff: one metre closer than
 the safety distance costs the whole mission, and a deterministic policy gradient sees no
-slope there (docs/results.md). The shield is the classical answer (Alshiekh et al., "Safe
+slope there (docs/results/shield.md). The shield is the classical answer (Alshiekh et al., "Safe
 Reinforcement Learning via Shielding", AAAI 2018; Dalal et al., "Safe Exploration in
 Continuous Action Spaces", 2018, a one-step safety layer): it keeps the actor's action
 unless that action's swept path of the coming step comes within the safety distance plus

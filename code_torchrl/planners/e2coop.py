@@ -98,7 +98,7 @@ Deviations from the authors' code that remain with ``variant="authors"`` (and wh
   non-avoiding UAV's step to 5 m in the first step, and the centre moves at their mean
   step); ``centre_step=5`` gives that trail, which fits only where the UAVs fly the authors'
   per-UAV steps as well (``E2CoopAuthorsEpisode(steps="authors")`` on their test, see
-  docs/results.md): on the task every UAV flies one UAV step;
+  docs/results/e2coop.md): on the task every UAV flies one UAV step;
 - the virtual centre stops at the destination instead of oscillating around it, and the
   curvature grid index stops at 350 (the authors' bound of 360 reads outside the grid,
   which gives NaN costs that never win);

@@ -1,13 +1,13 @@
 # @package _global_
 # Beyond the paper: more UAVs. CoDe and the two best other algorithms of the paper's
-# comparison on 2U1O (Naive Default, VDN; docs/results.md) on 5U3O and 8U4O, 3 seeds.
+# comparison on 2U1O (Naive Default, VDN; docs/results/history.md) on 5U3O and 8U4O, 3 seeds.
 #   code-train -m +experiment=beyond hydra/launcher=local_parallel
 #   code-report runs/beyond
 # Same per-run budget as +experiment=table1.
-# The paper's objective (objective=paper): the setting of the results docs/results.md reports for it.
+# The paper's objective (objective=paper): the setting of the results docs/results/history.md reports for it.
 # and the paper's learner: no target actor, one critic, no target smoothing (conf/learner/paper.yaml).
 # Every algorithm with the shared inputs and tuning (conf/tuning/shared.yaml); add tuning=legacy for the
-# per-algorithm settings of the runs docs/results.md reports.
+# per-algorithm settings of the runs docs/results/history.md reports.
 defaults:
   - override /objective: paper
   - override /learner: paper

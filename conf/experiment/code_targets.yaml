@@ -3,7 +3,7 @@
 #   code-train -m +experiment=code_targets env=2u1o
 #   code-train -m +experiment=code_targets env=3u2o train.episodes=2500
 #   code-report runs/results
-# The paper's objective (objective=paper): the setting of the results docs/results.md reports for it.
+# The paper's objective (objective=paper): the setting of the results docs/results/history.md reports for it.
 # and the paper's learner: no target actor, one critic, no target smoothing (conf/learner/paper.yaml).
 defaults:
   - override /objective: paper

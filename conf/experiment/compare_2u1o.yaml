@@ -3,10 +3,10 @@
 # runs from +experiment=code_targets (same budget and seeds):
 #   code-train -m +experiment=compare_2u1o hydra/launcher=local_parallel
 #   code-report runs/results
-# The paper's objective (objective=paper): the setting of the results docs/results.md reports for it.
+# The paper's objective (objective=paper): the setting of the results docs/results/history.md reports for it.
 # and the paper's learner: no target actor, one critic, no target smoothing (conf/learner/paper.yaml).
 # Every algorithm with the shared inputs and tuning (conf/tuning/shared.yaml); add tuning=legacy for the
-# per-algorithm settings of the runs docs/results.md reports.
+# per-algorithm settings of the runs docs/results/history.md reports.
 defaults:
   - override /objective: paper
   - override /learner: paper

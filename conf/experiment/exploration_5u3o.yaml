@@ -1,7 +1,7 @@
 # @package _global_
 # Training on 5U3O itself with part of the swarm exploring: exploration.agent_fraction 1 (every
 # UAV explores, the default) against 0.25 (a quarter of the UAVs, drawn per episode), the flat
-# actor, 3 seeds; the recipe of the 5U3O runs in docs/results.md ("One set-encoder actor for every
+# actor, 3 seeds; the recipe of the 5U3O runs in docs/results/large-swarms.md ("One set-encoder actor for every
 # size"): the shield in training, two updates per episode, energy weight 2, 4000 episodes.
 #   code-train -m +experiment=exploration_5u3o hydra/launcher=local_parallel
 #   code-report runs/exploration_5u3o

@@ -1,6 +1,6 @@
 # @package _global_
 # The mission objective and the default learner, one scenario preset per sweep
-# (docs/results.md, "The mission objective"):
+# (docs/results/mission-objective.md):
 #   code-train -m +experiment=mission +preset=3u2o hydra/launcher=local_parallel          # seeds 0-4
 #   code-train -m +experiment=mission +preset=2u1o reward=ave,min seed=0,1,2 hydra/launcher=local_parallel
 #   code-train -m +experiment=mission +preset=3u2o env.r_energy=0,2 seed=0,1,2 hydra/launcher=local_parallel

@@ -4,7 +4,7 @@
 #   code-train -m +experiment=ppo_init_std hydra/launcher=local_parallel
 #   code-report runs/ppo_init_std/2u1o-ave
 # The value with the highest mean validation success is the one the comparison runs with
-# (docs/results.md, "MAPPO and IPPO").
+# (docs/results/comparisons.md, "MAPPO and IPPO").
 hydra:
   sweeper:
     params:

@@ -7,14 +7,14 @@
 # finished runs (train.resume=true continues interrupted ones).
 #
 # Budget: 1500 episodes per run, exploration annealed over the first 1000 — the budget at
-# which CoDe passes 95 % on 2U1O (docs/results.md) and the whole sweep fits about an hour
+# which CoDe passes 95 % on 2U1O (docs/results/history.md) and the whole sweep fits about an hour
 # on a 2-core machine. The paper trains far longer (its epsilon schedule spans 12 000
 # episodes); raise train.episodes / exploration.anneal_episodes on the command line for a
 # longer sweep, e.g. train.episodes=6000 exploration.anneal_episodes=4000.
-# The paper's objective (objective=paper): the setting of the results docs/results.md reports for it.
+# The paper's objective (objective=paper): the setting of the results docs/results/history.md reports for it.
 # and the paper's learner: no target actor, one critic, no target smoothing (conf/learner/paper.yaml).
 # Every algorithm with the shared inputs and tuning (conf/tuning/shared.yaml); add tuning=legacy for the
-# per-algorithm settings of the runs docs/results.md reports.
+# per-algorithm settings of the runs docs/results/history.md reports.
 defaults:
   - override /objective: paper
   - override /learner: paper

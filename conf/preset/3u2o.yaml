@@ -1,11 +1,11 @@
 # @package _global_
-# 3U2O with the budget of its reported results (docs/results.md, "The mission objective"):
+# 3U2O with the budget of its reported results (docs/results/mission-objective.md, docs/results/final-configuration.md):
 #   make train ARGS="+preset=3u2o"          # or: code-train +preset=3u2o seed=1
 # Two gradient updates per collected episode: 3U2O's learner is short of updates at one.
 # The policies fly through the one-step safety shield (models.OneStepShield), in training too;
 # through it, a higher energy weight buys straighter flight without costing arrivals.
 # With reward=min add env.r_energy=0.5: under the minimum over UAVs the weight 2 drives the swarm
-# out of the arena (docs/results.md, "The final configuration").
+# out of the arena (docs/results/final-configuration.md).
 defaults:
   - override /env: 3u2o
 
