@@ -17,7 +17,7 @@
 # (5e-4, one update per batch) are tuning=legacy's (conf/tuning_keys/legacy_coma.yaml).
 #
 # Critic: pymarl's, one output per bin of the agent's own heading (algo.critic_own_action=heads);
-# algo.critic_own_action=input takes that heading as an input instead (README, "COMA's critic").
+# algo.critic_own_action=input takes that heading as an input instead (docs/training.md, "COMA").
 defaults:
   - coma_schema@algo  # code_torchrl/algorithms/coma.py
   - _self_
