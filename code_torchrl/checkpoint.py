@@ -57,5 +57,10 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
 
 def save_json(path: str | os.PathLike, data: Any) -> None:
     """Atomically write a JSON summary."""
-    text = json.dumps(data, indent=2, sort_keys=True).encode()
-    _atomic_write(Path(path), lambda handle: handle.write(text))
+    save_text(path, json.dumps(data, indent=2, sort_keys=True))
+
+
+def save_text(path: str | os.PathLike, text: str) -> None:
+    """Atomically write a text file (a run's ``config.yaml``)."""
+    data = text.encode()
+    _atomic_write(Path(path), lambda handle: handle.write(data))

@@ -21,7 +21,7 @@ from typing import Any
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
-from code_torchrl.checkpoint import load_checkpoint
+from code_torchrl.checkpoint import load_checkpoint, save_text
 from code_torchrl.config import ConfigError, config_diff
 
 CHECKPOINT = "checkpoint.pt"
@@ -30,7 +30,7 @@ CONFIG = "config.yaml"
 LEGACY_BUFFER = "buffer.pt"  # earlier versions: one buffer file, written before the checkpoint
 _BUFFER = re.compile(r"buffer-\d+\.pt")
 # the temporary files of code_torchrl.checkpoint's atomic writes: .<name>.<random>.tmp
-_PARTIAL = re.compile(r"\.(checkpoint\.pt|buffer(-\d+)?\.pt|summary\.json)\..+\.tmp")
+_PARTIAL = re.compile(r"\.(checkpoint\.pt|buffer(-\d+)?\.pt|summary\.json|config\.yaml)\..+\.tmp")
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +81,13 @@ class RunFolder:
         except yaml.YAMLError as err:
             first = str(err).splitlines()[0] if str(err) else type(err).__name__
             raise ConfigError(f"{path} is not valid YAML ({first}); move it aside or pass train.overwrite=true") from None
-        return config if isinstance(config, dict) else None
+        if not isinstance(config, dict):
+            return None
+        try:  # earlier versions saved the config unresolved (e.g. algo.actor_features: ${.features})
+            return resolved(config, config.get("run_dir"))
+        except Exception as err:  # noqa: BLE001 (any OmegaConf resolution error: one line)
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            raise ConfigError(f"{path} cannot be resolved ({first}); move it aside or pass train.overwrite=true") from None
 
     # ------------------------------------------------------------------ decisions (read only)
     def check(self, cfg: DictConfig, allow_finished: bool = True) -> dict[str, Any] | None:
@@ -146,7 +152,9 @@ class RunFolder:
         if cfg.train.resume and self.checkpoint is None:
             log.info("train.resume=true but no checkpoint in %s: starting a new run", self.path)
         self.path.mkdir(parents=True, exist_ok=True)
-        OmegaConf.save(cfg, self.path / CONFIG)
+        # resolved, as the checkpoint stores it: a run killed before its first checkpoint is compared
+        # by this file alone, value for value
+        save_text(self.path / CONFIG, OmegaConf.to_yaml(OmegaConf.create(resolved(cfg, str(self.path)))))
 
     def buffer_file(self) -> str | None:
         """The buffer file the checkpoint was saved with (``buffer.pt`` for earlier versions)."""
@@ -167,6 +175,18 @@ class RunFolder:
                 item.unlink()
                 removed.append(item.name)
         return removed
+
+
+def resolved(cfg: DictConfig | dict[str, Any], run_dir: Any) -> dict[str, Any]:
+    """``cfg`` as plain values with every interpolation resolved, Hydra's node left out and
+    ``run_dir`` (``${hydra:runtime.output_dir}``, resolvable only inside Hydra's app) set to ``run_dir``."""
+    plain = OmegaConf.to_container(cfg, resolve=False) if isinstance(cfg, DictConfig) else dict(cfg)
+    plain.pop("hydra", None)
+    plain.pop("run_dir", None)
+    out = OmegaConf.to_container(OmegaConf.create(plain), resolve=True)
+    if run_dir is not None:
+        out["run_dir"] = run_dir
+    return out
 
 
 def remove_if_empty(path: str | Path, stop: str | Path) -> None:

@@ -177,6 +177,8 @@ class Trainer:
         elif cfg.train.init_from:  # a new run that starts from another run's networks
             load_networks(self.learner, cfg.train.init_from, cfg.algo.name)
         folder.commit(cfg)  # the first write
+        if self.episodes:
+            logging.getLogger(__name__).info("resumed from %s at episode %d", self.checkpoint_path, self.episodes)
         # TorchRL's loggers: run_dir/tensorboard/ (events) or run_dir/csv/scalars/<tag>.csv
         self.logger = get_logger(cfg.logger, logger_name=str(self.run_dir), experiment_name=cfg.logger)
         if self.episodes == 0 and cfg.logger == "csv":
