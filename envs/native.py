@@ -10,10 +10,13 @@ backend; the outputs agree with it to float32 rounding (``tests/test_env_native.
 Built with :func:`torch.utils.cpp_extension.load`, which caches the build per source and
 machine under ``TORCH_EXTENSIONS_DIR`` (by default ``~/.cache/torch_extensions``) and locks
 it against concurrent builds (two training processes starting at once build it once).
-Needs a C++ compiler and ninja; the default backend needs neither.
+Needs a C++ compiler and ninja (a dependency, from the package index; a system one is used
+first); the default backend needs neither.
 """
 from __future__ import annotations
 
+import os
+import shutil
 from pathlib import Path
 from types import ModuleType
 
@@ -30,19 +33,35 @@ NON_FINITE_ACTION = "SwarmAvoidanceEnv.step: action contains NaN or inf; allowed
 _EXTENSION: ModuleType | None = None
 
 
+def ninja_on_path() -> str | None:
+    """Where ``ninja`` is found for the build, putting the ``ninja`` package's (a dependency) on
+    ``PATH`` when there is no system one: torch's builder looks for it on ``PATH`` only, which
+    lacks a virtual environment's ``bin/`` when its Python is run without activating it."""
+    found = shutil.which("ninja")
+    if found is None:
+        try:
+            import ninja
+        except ImportError:
+            return None
+        os.environ["PATH"] = os.pathsep.join([ninja.BIN_DIR, os.environ.get("PATH", "")])
+        found = shutil.which("ninja")
+    return found
+
+
 def load_extension() -> ModuleType:
     """The compiled module (built the first time on this machine, then loaded from the cache)."""
     global _EXTENSION
     if _EXTENSION is None:
         from torch.utils.cpp_extension import load
 
+        ninja_on_path()
         try:
             _EXTENSION = load(name="code_torchrl_swarm_kernel", sources=[str(SOURCE)],
                               extra_cflags=["-O3", "-ffp-contract=off"], verbose=False)
         except Exception as err:  # noqa: BLE001 (compiler missing, ninja missing, build error: one line either way)
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             raise RuntimeError(f"SwarmAvoidanceEnv: backend='native' could not be built ({first}); allowed: "
-                               "backend='torch', or a machine with a C++ compiler and ninja") from None
+                               "backend='torch', or a machine with a C++ compiler") from None
     return _EXTENSION
 
 

@@ -115,8 +115,10 @@ class EpisodeLoss(LossModule):
     per-step inputs; here the next joint action comes from the recurrent actor rolled out
     over the padded episode and enters a critic of the joint action. The losses therefore
     build their targets from TorchRL's functional estimators on tensors
-    (:func:`~code_torchrl.losses.ops.td_target`), and :meth:`make_value_estimator` accepts
-    ``TD0`` only (optionally with a new ``gamma``; MADDPG and CoDe also ``TDLambda``).
+    (:func:`~code_torchrl.losses.ops.td_target`). :meth:`make_value_estimator` accepts ``TD0``
+    here (optionally with a new ``gamma``); MADDPG and CoDe also take ``TDLambda`` (lambda-returns
+    along the replayed episode), COMA builds TD(lambda) itself (``td_lambda=``), MAPPO/IPPO use
+    TorchRL's ``MAGAE``.
     """
 
     @dataclass
@@ -217,7 +219,7 @@ class EpisodeLoss(LossModule):
         return key if isinstance(key, tuple) else (key,)
 
     def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
-        """Only ``TD0`` is supported (TD targets are built in the loss, see the class doc).
+        """``TD0`` (TD targets are built in the loss, see the class doc); subclasses may take more.
 
         ``make_value_estimator(gamma=0.95)`` changes the discount.
         """
@@ -380,6 +382,8 @@ class EpisodeLoss(LossModule):
     td_critic_input: str | None = None
     #: whether the critic is a ``TensorDictModule`` (set by :meth:`check_critic`)
     td_critic: bool = False
+    #: the per-agent input width that ``TensorDictModule`` critic declares (``None``: lazy or unknown)
+    td_critic_width: int | None = None
 
     def check_critic(self, critic: nn.Module) -> None:
         """Accept an ``nn.Module`` critic called with tensors, or (where the loss supports it)
@@ -407,11 +411,20 @@ class EpisodeLoss(LossModule):
                 f"{self.td_critic_input}) and an out_key for [*, n, 1]; got in_keys={list(critic.in_keys)}, "
                 f"out_keys={list(critic.out_keys)}"
             )
+        self.td_critic_width = declared_input_width(critic.module if hasattr(critic, "module") else critic)
 
     def _call_td_critic(self, features: torch.Tensor) -> torch.Tensor:
         """A ``TensorDictModule`` critic on per-agent features ``[*, n, F]`` -> ``[*, n, 1]``
         (call inside ``params.to_module(self.value_network)``)."""
         module = self.value_network
+        width = features.shape[-1]
+        if self.td_critic_width is not None and self.td_critic_width != width:
+            # checked here, where F is first known: torch's own error names matrix shapes, not the contract
+            raise ValueError(
+                f"{type(self).__name__}: the TensorDictModule critic takes per-agent inputs of width "
+                f"{self.td_critic_width}, but the loss hands it width {width}; allowed: a critic built for "
+                f"{width} inputs per agent, {self.td_critic_input}"
+            )
         td = TensorDict({module.in_keys[0]: features}, batch_size=[], device=features.device)
         return module(td).get(module.out_keys[0])
 
@@ -436,3 +449,15 @@ class EpisodeLoss(LossModule):
         """``value_network(*inputs)`` evaluated with ``params`` (online, detached or target)."""
         with params.to_module(self.value_network, preserve_module_state=False):
             return self.value_network(*inputs)
+
+
+def declared_input_width(module: nn.Module) -> int | None:
+    """The per-agent input width a critic module was built for: a ``MultiAgentMLP``'s
+    ``n_agent_inputs``, else the first ``nn.Linear``'s ``in_features``; ``None`` when lazy or unknown."""
+    width = getattr(module, "n_agent_inputs", None)
+    if isinstance(width, int):
+        return width
+    for sub in module.modules():
+        if isinstance(sub, nn.Linear) and not isinstance(sub, nn.modules.lazy.LazyModuleMixin):
+            return sub.in_features
+    return None

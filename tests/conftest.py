@@ -28,7 +28,9 @@ def native_toolchain_missing() -> str:
     """Why the compiled step (``backend="native"``) cannot be built here, or "" when it can."""
     import shutil
 
-    missing = [tool for tool in ("c++", "ninja") if shutil.which(tool) is None]
+    from code_torchrl.envs.native import ninja_on_path
+
+    missing = [tool for tool, found in (("c++", shutil.which("c++")), ("ninja", ninja_on_path())) if found is None]
     return f"no {' and no '.join(missing)} on PATH: backend='native' cannot be built here" if missing else ""
 
 

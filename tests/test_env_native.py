@@ -6,6 +6,8 @@ the state properties, the partial-step mask and TorchRL's spec check see the sam
 """
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
@@ -100,5 +102,21 @@ def test_a_machine_without_the_toolchain_gets_one_line(monkeypatch, tmp_path):
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))  # no cached build, and no tools to build it
     monkeypatch.setenv("PATH", "")
     with pytest.raises(RuntimeError, match=r"^SwarmAvoidanceEnv: backend='native' could not be built \(.*\); "
-                                           r"allowed: backend='torch', or a machine with a C\+\+ compiler and ninja$"):
+                                           r"allowed: backend='torch', or a machine with a C\+\+ compiler$"):
         SwarmAvoidanceEnv(2, 1, backend="native")
+
+
+def test_ninja_comes_from_the_package_where_the_machine_has_none(monkeypatch, tmp_path):
+    """torch's builder looks for ninja on PATH only; the ninja package (a dependency) fills in for a
+    machine without a system one, so the compiled step builds with just a C++ compiler."""
+    import shutil
+
+    import ninja
+
+    from code_torchrl.envs.native import ninja_on_path
+
+    monkeypatch.setenv("PATH", str(tmp_path))  # a PATH without ninja
+    assert shutil.which("ninja") is None
+    found = ninja_on_path()
+    assert found is not None and found.startswith(ninja.BIN_DIR)
+    assert ninja_on_path() == found and os.environ["PATH"].count(ninja.BIN_DIR) == 1  # added once

@@ -21,6 +21,13 @@ from code_torchrl.trained_actor import load_actor
 DATA = Path(__file__).parent / "data" / "legacy_checkpoints"
 EXPECTED = torch.load(DATA / "expected_outputs.pt", weights_only=True)
 NAMES = ["code_2u1o_format2", "vdn_2u1o_format2", "coma_2u1o_format2", "code_3u2o_format1"]
+# The stored outputs were computed on one CPU; another CPU's BLAS (MKL picks kernels by the
+# instruction set) sums the same float32 products in another order. The float32 forward pass
+# differs from the float64 one by at most 3.5e-8 on these actors (outputs up to 0.5 in size,
+# five GRU steps of width 8), so 1e-6 leaves 30x that for another summation order while
+# staying 4000x below the smallest difference a wrongly loaded actor makes (COMA's best and
+# last actors differ by 4.4e-3).
+OUTPUT_ATOL = 1e-6
 
 
 @pytest.mark.parametrize("which", ["best", "last"])
@@ -32,7 +39,8 @@ def test_load_actor_rebuilds_the_actor_the_old_code_loaded(name, which):
     assert torch.equal(torch.get_rng_state(), before)  # the caller's RNG is untouched
     assert type(actor).__name__ == expected["type"] and not actor.training
     with torch.no_grad():
-        assert torch.equal(actor.forward_sequence(expected["observation"]), expected["output"])
+        output = actor.forward_sequence(expected["observation"])
+    torch.testing.assert_close(output, expected["output"], atol=OUTPUT_ATOL, rtol=0)
     assert config["algo"]["name"] == name.split("_")[0]
 
 
@@ -59,6 +67,11 @@ def test_the_old_learner_state_loads_for_a_resume(name):
     for key, value in upgrade_central_critic_keys(state["learner"]["loss"]).items():
         assert torch.equal(loaded[key], value), key
     assert float(learner.exploration.eps) == float(state["learner"]["exploration"]["eps"])
+
+
+def test_the_output_tolerance_separates_the_actors_of_one_checkpoint():
+    best, last = EXPECTED["coma_2u1o_format2/best"]["output"], EXPECTED["coma_2u1o_format2/last"]["output"]
+    assert (best - last).abs().max() > 1000 * OUTPUT_ATOL
 
 
 def test_old_critic_names_map_onto_the_branch_base():

@@ -10,7 +10,7 @@ from torchrl.objectives import ValueEstimators
 
 from code_torchrl.losses import AgentQLoss, CoDeLoss, VDNLoss
 from code_torchrl.models import AgentCritic, GRUActor
-from test_loss_code import OBS, V, make_batch, make_loss
+from test_loss_code import OBS, S, V, make_batch, make_loss
 
 pytestmark = pytest.mark.usefixtures("seeded_quiet_losses")
 
@@ -79,6 +79,31 @@ def test_tensordict_module_critics_need_one_in_key_and_are_refused_where_unsuppo
     _, _, shapley_critic = make("shapley")
     with pytest.raises(TypeError, match=r"ShapleyLoss: the critic is a TensorDictModule .*allowed: an nn.Module"):
         type(make("shapley")[0])(actor, TensorDictModule(shapley_critic, in_keys=["x"], out_keys=["q"]), n_agents=3)
+
+
+@pytest.mark.parametrize("centralised", [True, False])
+def test_a_tensordict_critic_of_the_wrong_width_is_refused_naming_the_width_handed_over(centralised):
+    """CoDe hands each agent's observation, action, mask bit and the state (D + d + 1 + S), VDN the
+    observation and action (D + d): a critic built for another width is refused in one line."""
+    from torchrl.modules import MultiAgentMLP
+
+    actor, batch = GRUActor(OBS, 3), make_batch(n=3)
+    width = V * 8 + (2 + S if centralised else 1)
+    wrong = MultiAgentMLP(width - 1, 1, 3, centralized=centralised, share_params=True, depth=1, num_cells=8)
+    critic = TensorDictModule(wrong, in_keys=["critic_in"], out_keys=["q"])
+    loss = CoDeLoss(actor, critic, n_agents=3, num_samples=2) if centralised else VDNLoss(actor, critic, n_agents=3)
+    with pytest.raises(ValueError) as err:
+        loss(batch)
+    message = str(err.value)
+    assert "\n" not in message
+    assert f"width {width - 1}, but the loss hands it width {width}" in message
+    right = MultiAgentMLP(width, 1, 3, centralized=centralised, share_params=True, depth=1, num_cells=8)
+    loss = type(loss)(actor, TensorDictModule(right, in_keys=["critic_in"], out_keys=["q"]), n_agents=3)
+    assert torch.isfinite(loss(batch)["loss_value"])
+    plain = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(width + 3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1)),
+                             in_keys=["critic_in"], out_keys=["q"])
+    with pytest.raises(ValueError, match=f"width {width + 3}, but the loss hands it width {width}"):
+        type(loss)(actor, plain, n_agents=3)(batch)
 
 
 def test_td_lambda_estimator_sets_lambda_returns_and_others_say_why_not():
