@@ -103,6 +103,12 @@ class TrainConfig:
     shield_buffer: float = 1.0  # metres
     # turns of each sensed UAV the shield checks (1: it keeps its velocity; k > 1: the worst of k)
     shield_other_turns: int = 1
+    # the post-posed shield (code_torchrl.shield_feedback): > 0 replays the actor's proposal as the
+    # action taken, the team reward losing this times the share of UAVs whose proposal the shield changed
+    shield_penalty: float = 0.0
+    # > 0: the chance that the shield flies a training episode falls linearly from 1 to 0 at this
+    # episode (validation and test keep it), so the actor meets its own mistakes late in training
+    shield_anneal_episodes: int = 0
     # a code-train checkpoint whose networks (actor, critics, targets, as its run ended) start this
     # run, with fresh optimisers and an empty replay buffer: a curriculum stage, a fine-tuning
     init_from: str = ""
@@ -234,7 +240,9 @@ def config_diff(saved: Any, requested: Any) -> list[str]:
 HASH_NEUTRAL: dict[str, Any] = {"algo.policy_delay": 1, "algo.buffer_steps": 0, "train.init_from": "",
                                  "exploration.agent_fraction": 1.0, "exploration.noise_correlation": 0.0,
                                  "train.shield_other_turns": 1, "algo.critic_own_action": "heads",
-                                 "env.backend": "torch", "algo.target_entropy_weight": None, "algo.alpha_lr": 0.01}
+                                 "env.backend": "torch", "algo.target_entropy_weight": None, "algo.alpha_lr": 0.01,
+                                 "train.shield_penalty": 0.0, "algo.shield_imitation": 0.0,
+                                 "train.shield_anneal_episodes": 0}
 
 
 def config_hash(cfg: Any) -> str:
@@ -345,6 +353,9 @@ def validate(cfg: Any) -> None:
            "train.collector_workers", cfg.train.collector_workers, ">= 0 and dividing train.num_envs")
     _check(cfg.train.shield_buffer >= 0.0, "train.shield_buffer", cfg.train.shield_buffer, "a float >= 0 (metres)")
     _check(cfg.train.shield_other_turns >= 1, "train.shield_other_turns", cfg.train.shield_other_turns, "an int >= 1")
+    _check(cfg.train.shield_penalty >= 0.0, "train.shield_penalty", cfg.train.shield_penalty, "a float >= 0")
+    _check(cfg.train.shield_anneal_episodes >= 0, "train.shield_anneal_episodes", cfg.train.shield_anneal_episodes,
+           "an int >= 0 (0: the shield flies every training episode)")
     _check(cfg.train.safety_margin >= 0.0, "train.safety_margin", cfg.train.safety_margin, "a float >= 0 (metres)")
     _check(cfg.train.warmup_episodes >= 0, "train.warmup_episodes", cfg.train.warmup_episodes, ">= 0")
     _check(cfg.train.time_budget_s >= 0, "train.time_budget_s", cfg.train.time_budget_s, ">= 0 (0 = no limit)")

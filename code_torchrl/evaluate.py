@@ -47,12 +47,12 @@ from tqdm import tqdm
 from code_torchrl.checkpoint import load_checkpoint
 from code_torchrl.config import ConfigError, EnvConfig, check_device, register_group_options_resolver
 from code_torchrl.environment import make_env
-from code_torchrl.evaluation import run_episodes
-from code_torchrl.planners import PLANNERS, ActorPolicy, Policy, make_planner
+from code_torchrl.evaluation import SHIELD_COUNTS, run_episodes, shield_share
+from code_torchrl.planners import PLANNERS, ActorPolicy, Policy, ShieldedPolicy, make_planner
 from code_torchrl.runfolder import remove_if_empty
 from code_torchrl.trained_actor import actor_spec
 
-SHIELD_PREFIX = "shield:"  # policies=[shield:PATH]: the checkpoint's actor through models.OneStepShield
+SHIELD_PREFIX = "shield:"  # policies=[shield:PATH | shield:PLANNER]: the actor or planner through models.OneStepShield
 LAST_PREFIX = "last:"  # policies=[last:PATH]: the run's final actor instead of the one chosen on validation seeds
 
 PAPER_TABLE2 = {
@@ -119,7 +119,7 @@ class PlannerConfigs:
 class EvalConfig:
     env: EnvConfig = field(default_factory=lambda: EnvConfig(name="3u2o", n_uavs=3, n_obstacles=2))
     policies: list[str] = field(default_factory=lambda: ["e2coop", "orca", "apf", "straight"])
-    # metres beyond the safety distances that a ``shield:PATH`` policy keeps (models.OneStepShield)
+    # metres beyond the safety distances that a ``shield:PATH`` or ``shield:PLANNER`` policy keeps (models.OneStepShield)
     shield_buffer: float = 1.0
     # turns of each sensed UAV that the shield checks (1: it keeps its velocity; k > 1: the worst of k)
     shield_other_turns: int = 1
@@ -208,6 +208,9 @@ def build_policy(spec: str, cfg: Any) -> Policy:
         except ImportError as err:
             raise EvalError(str(err)) from None
     path, shielded, which = checkpoint_of(spec)
+    if path in PLANNERS:  # shield:PLANNER (check_policies refused last:PLANNER)
+        return ShieldedPolicy(build_policy(path, cfg), buffer=float(cfg.shield_buffer),
+                              other_turns=int(cfg.shield_other_turns))
     config = check_checkpoint(path, cfg.env.n_uavs, cfg.env.n_obstacles)
     name = config.get('algo', {}).get('name', 'actor') + ("+shield" if shielded else "") + ("@last" if which == "last" else "")
     return ActorPolicy.from_checkpoint(path, device=cfg.device, label=f"{name}:{path}",
@@ -234,9 +237,13 @@ def check_policies(cfg: Any) -> None:
     if not cfg.policies:
         raise EvalError("policies is empty; give at least one of " + " | ".join(PLANNERS) + " or a checkpoint path")
     for spec in cfg.policies:
-        if spec not in PLANNERS:
-            check_checkpoint(checkpoint_of(spec)[0], cfg.env.n_uavs, cfg.env.n_obstacles)
-        elif spec == "orca":
+        path, shielded, which = checkpoint_of(spec)
+        if path in PLANNERS and which == "last":
+            raise EvalError(f"policy {spec!r} is invalid: last: names a checkpoint's final actor; a planner has none "
+                            f"(allowed: {path} or {SHIELD_PREFIX}{path})")
+        if path not in PLANNERS:
+            check_checkpoint(path, cfg.env.n_uavs, cfg.env.n_obstacles)
+        elif path == "orca":
             try:
                 import rvo2  # noqa: F401  (the optional orca extra: only checked for when asked for)
             except ImportError:
@@ -338,6 +345,8 @@ def evaluate_policy(cfg: Any, spec: str, bar: tqdm | None = None) -> tuple[str, 
         "steps_mean": float(cat["steps"].double().mean()),
         "path_length_uav_mean": float(cat["path_length"].double().mean()),
     }
+    if SHIELD_COUNTS[0] in cat:  # the share of UAV decisions the shield changed, the mean size of a change
+        summary.update(shield_share(*(cat[key] for key in SHIELD_COUNTS)))
     return getattr(policy, "name", spec), summary
 
 
@@ -380,8 +389,8 @@ def markdown_table(results: dict[str, dict[str, Any]], scenario: str, reward: st
     lines = [
         f"| {scenario}, r_{reward} | reaction time / decision (ms) | per planning decision (ms) "
         "| energy cost (rad / episode) | d_U2O (m) | d_U2U (m) | collision rate | success rate | episode reward "
-        "| left the arena | timed out | UAVs arrived |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| left the arena | timed out | UAVs arrived | shield changed (share of decisions, mean size) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for label, r in results.items():
         lines.append(
@@ -389,7 +398,8 @@ def markdown_table(results: dict[str, dict[str, Any]], scenario: str, reward: st
             f"{_ms(r['reaction_ms_planning_mean'], r['reaction_ms_planning_std'])} | "
             f"{r['energy_episode_mean']:.2f} ± {r['energy_episode_std']:.2f} | {r['d_u2o_mean']:.2f} | {r['d_u2u_mean']:.2f} | "
             f"{r['collision_rate']:.0%} | {r['success_rate']:.0%} | {r['episode_reward_mean']:.2f} ± {r['episode_reward_std']:.2f} | "
-            f"{r['exit_rate']:.0%} | {r['timeout_rate']:.0%} | {r['arrival_rate']:.0%} |"
+            f"{r['exit_rate']:.0%} | {r['timeout_rate']:.0%} | {r['arrival_rate']:.0%} | "
+            + (f"{r['shield_share']:.2%}, {r['shield_change']:.2f} |" if "shield_share" in r else "– |")
         )
     return "\n".join(lines) + "\n"
 

@@ -18,6 +18,10 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from code_torchrl.environment import base_env
 from code_torchrl.envs.physics import swept_distance
+from code_torchrl.models import SHIELD_KEYS
+
+#: per-episode counts of a policy flown through the one-step shield (``shield_counts``)
+SHIELD_COUNTS = ("shield_changed", "shield_decisions", "shield_correction")
 
 
 def first_done_metrics(rollout: TensorDictBase) -> TensorDictBase:
@@ -30,19 +34,49 @@ def first_done_metrics(rollout: TensorDictBase) -> TensorDictBase:
     return rollout.get("next").get("metrics")[rows, first]
 
 
+def shield_counts(steps: TensorDictBase, valid: torch.Tensor) -> dict[str, torch.Tensor] | None:
+    """What the shield did in ``steps`` (a policy's outputs, ``[B, ...]``) where ``valid`` (``[B, ...]``,
+    the leading dimensions of ``steps``): per row ``[B]``, the UAV decisions it changed, the decisions
+    made (UAVs not yet arrived) and the summed size of its changes (``|executed - proposed|``, in units
+    of the maximum turn); ``None`` when no shield acted."""
+    changed = steps.get(SHIELD_KEYS["changed"], None)
+    if changed is None:
+        return None
+    keep = valid.reshape(*valid.shape, *(1,) * (changed.ndim - valid.ndim)).to(torch.float64)
+    size = (steps.get(("agents", "action")) - steps.get(SHIELD_KEYS["proposed"])).abs() * changed
+    parts = (changed, steps.get(SHIELD_KEYS["deciding"]), size)
+    return {key: (part.to(torch.float64) * keep).flatten(1).sum(1) for key, part in zip(SHIELD_COUNTS, parts)}
+
+
+def shield_share(changed: torch.Tensor, decisions: torch.Tensor, correction: torch.Tensor) -> dict[str, float]:
+    """The share of UAV decisions the shield changed and the mean size of a change, from summed counts."""
+    n_changed = float(changed.sum())
+    return {"shield_share": n_changed / max(float(decisions.sum()), 1.0),
+            "shield_change": float(correction.sum()) / n_changed if n_changed else 0.0}
+
+
 @torch.no_grad()
 def evaluate(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase], seed: int, max_steps: int) -> TensorDictBase:
-    """Per-episode metrics of ``policy`` on ``env.batch_size[0]`` seeded episodes."""
+    """Per-episode metrics of ``policy`` on ``env.batch_size[0]`` seeded episodes (with
+    :data:`SHIELD_COUNTS` over each first episode when the policy flies through the shield)."""
     env.set_seed(seed)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = env.rollout(max_steps, policy, break_when_any_done=False, auto_reset=True)
-    return first_done_metrics(rollout)
+    metrics = first_done_metrics(rollout)
+    done = rollout.get(("next", "done")).squeeze(-1)
+    first = done.float().argmax(-1, keepdim=True)
+    counts = shield_counts(rollout, torch.arange(done.shape[1], device=done.device) <= first)
+    for key, value in (counts or {}).items():
+        metrics.set(key, value)
+    return metrics
 
 
 def summarise(metrics: TensorDictBase) -> dict[str, float]:
-    """Scalar summary (rates and means) of per-episode metrics."""
+    """Scalar summary (rates and means) of per-episode metrics (and the shield's share, if it flew)."""
     collision = metrics["collision"].float()
+    shield = shield_share(*(metrics[key] for key in SHIELD_COUNTS)) if SHIELD_COUNTS[0] in metrics.keys() else {}
     return {
+        **shield,
         "success_rate": metrics["success"].float().mean().item(),
         "collision_rate": collision.mean().item(),
         "episode_reward": metrics["episode_reward"].mean().item(),
@@ -96,8 +130,9 @@ def run_episodes(env: EnvBase, policy, seed: int, max_steps: int, *, progress=No
     ``min_dist_u2o_safe``/``min_dist_u2u_safe`` ``[E]`` (minimum over the
     steps before the colliding step; over all steps for episodes without a collision),
     ``call_s`` ``[T]`` (seconds per policy call), ``decisions`` ``[T]`` (UAV decisions
-    produced by each call = envs × UAVs) and ``planned`` ``[T]`` (decisions that needed
-    planning, from ``policy.last_planned`` when the policy reports it).
+    produced by each call = envs × UAVs), ``planned`` ``[T]`` (decisions that needed
+    planning, from ``policy.last_planned`` when the policy reports it) and, for a policy
+    flown through the shield, :data:`SHIELD_COUNTS` ``[E]`` over each first episode.
     """
     base = base_env(env)
     env.set_seed(seed)
@@ -112,11 +147,15 @@ def run_episodes(env: EnvBase, policy, seed: int, max_steps: int, *, progress=No
     final = None
     arrived = torch.zeros(B, n, dtype=torch.bool, device=dev)
     calls, decisions, planned = [], [], []
+    shield = None  # per-row counts of the shield's changes (SHIELD_COUNTS) when the policy flies through it
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(max_steps):
             t0 = time.perf_counter()
             td = policy(td)
             calls.append(time.perf_counter() - t0)
+            counts = shield_counts(td, ~finished)
+            if counts is not None:
+                shield = counts if shield is None else {key: shield[key] + counts[key] for key in counts}
             decisions.append(B * n)
             planned.append(int(getattr(policy, "last_planned", B * n)))
             before_u, before_o, active = base.uav_pos.clone(), base.obs_pos.clone(), ~base.arrived
@@ -151,4 +190,5 @@ def run_episodes(env: EnvBase, policy, seed: int, max_steps: int, *, progress=No
     out["call_s"] = torch.tensor(calls, dtype=torch.float64)
     out["decisions"] = torch.tensor(decisions, dtype=torch.float64)
     out["planned"] = torch.tensor(planned, dtype=torch.float64)
+    out.update(shield or {})
     return out

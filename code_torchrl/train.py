@@ -43,8 +43,9 @@ from code_torchrl.buffer import MASK_KEY, make_replay_buffer
 from code_torchrl.checkpoint import load_checkpoint, save_checkpoint, save_json
 from code_torchrl.config import ConfigError, composition_error, register_configs, validate
 from code_torchrl.environment import make_env
-from code_torchrl.evaluation import evaluate, summarise
+from code_torchrl.evaluation import evaluate, shield_counts, shield_share, summarise
 from code_torchrl.models import CategoricalGRUActor, OneStepShield
+from code_torchrl.shield_feedback import shield_feedback
 from code_torchrl.runfolder import CHECKPOINT, LEGACY_BUFFER, SUMMARY, RunFolder, buffer_name, remove_if_empty
 from code_torchrl.runtime import peak_memory_mb, retain_freed_memory
 from code_torchrl.trained_actor import load_networks
@@ -153,8 +154,24 @@ class Trainer:
                 raise ConfigError(f"train.shield=true needs a continuous actor; algo={cfg.algo.name} picks heading "
                                   "bins (its loss reads the bin it sampled)")
             # the task's distances, not train.safety_margin's widened ones
-            self.learner.shield(OneStepShield.for_env(self.val_env, buffer=cfg.train.shield_buffer,
-                                                      other_turns=cfg.train.shield_other_turns))
+            def shield() -> OneStepShield:
+                return OneStepShield.for_env(self.val_env, buffer=cfg.train.shield_buffer,
+                                             other_turns=cfg.train.shield_other_turns)
+            deployed = shield()
+            # annealed out of collection only: validation and test fly through it as deployed
+            self.collection_shield = shield() if cfg.train.shield_anneal_episodes else deployed
+            self.learner.shield(self.collection_shield, evaluation=deployed)
+        if cfg.train.shield_anneal_episodes and (not cfg.train.shield or cfg.train.collector_workers):
+            raise ConfigError(f"train.shield_anneal_episodes={cfg.train.shield_anneal_episodes} needs train.shield=true "
+                              "and train.collector_workers=0 (the schedule is set on this process's policy)")
+        # what the replay learns from the shield's corrections (code_torchrl.shield_feedback)
+        self.shield_imitation = float(getattr(self.learner.loss, "shield_imitation", 0.0))
+        for key, value in (("train.shield_penalty", cfg.train.shield_penalty), ("algo.shield_imitation", self.shield_imitation)):
+            if value and not cfg.train.shield:
+                raise ConfigError(f"{key}={value} needs train.shield=true: it learns from the shield's corrections")
+            if value and self.learner.on_policy:
+                raise ConfigError(f"{key}={value} is invalid with algo={cfg.algo.name}: it rewrites the replayed "
+                                  "episodes of an off-policy learner")
         self.buffer = None if self.learner.on_policy else make_replay_buffer(
             cfg.algo.buffer_episodes, cfg.algo.buffer_steps, cfg.env.max_steps, cfg.algo.batch_episodes,
             keys=self.learner.loss.in_keys, device=cfg.device)
@@ -292,6 +309,9 @@ class Trainer:
         eps = getattr(self.learner.exploration, "eps", None)  # PPO's Gaussian has none (loss/policy_std instead)
         if eps is not None:
             self.logger.log_scalar("train/epsilon", float(eps), step=self.episodes)
+        counts = shield_counts(batch, batch.get(MASK_KEY))  # the exploring policy's proposals it changed
+        for key, value in ({} if counts is None else shield_share(*counts.values())).items():
+            self.logger.log_scalar(f"train/{key}", value, step=self.episodes)
 
     def _evaluate(self) -> dict[str, float]:
         """Validation episodes; keeps the best actor so far (success rate, then reward)."""
@@ -334,6 +354,14 @@ class Trainer:
                 self.logger.log_scalar(f"test_{which}/{key}", value, step=self.episodes)
         return result
 
+    def _anneal_shield(self) -> None:
+        """``train.shield_anneal_episodes``: the chance that the shield flies the next training episodes."""
+        anneal = self.cfg.train.shield_anneal_episodes
+        if anneal:
+            self.collection_shield.fly_probability = max(0.0, 1.0 - self.episodes / anneal)
+            self.logger.log_scalar("train/shield_fly_probability", self.collection_shield.fly_probability,
+                                   step=self.episodes)
+
     def _updates_for(self, new_episodes: int) -> int:
         if len(self.buffer) < max(self.cfg.train.warmup_episodes, 1):
             return 0
@@ -345,6 +373,7 @@ class Trainer:
     def run(self) -> dict[str, Any]:
         cfg = self.cfg
         self.start, self.cpu_start = time.perf_counter(), time.process_time()
+        self._anneal_shield()  # a resumed run continues the schedule where it stopped
         collector = make_collector(cfg, self.env, self.learner)
         bar = tqdm(total=cfg.train.episodes, initial=self.episodes, disable=not cfg.train.progress, unit="ep", dynamic_ncols=True)
         next_eval = (self.episodes // cfg.train.eval_every + 1) * cfg.train.eval_every
@@ -365,12 +394,15 @@ class Trainer:
                 k = batch.shape[0]
                 self._log_episodes(batch)
                 self.episodes += k
+                self._anneal_shield()
                 self.frames += int(batch.get(MASK_KEY).sum())
                 self.learner.exploration.step(k)
                 with self._timed("update_s"):
                     if self.learner.on_policy:  # COMA, MAPPO, IPPO: each fresh batch right away, no replay buffer
                         info, steps = self.learner.update_on_policy(batch)
                     else:
+                        if cfg.train.shield_penalty or self.shield_imitation:
+                            shield_feedback(batch, cfg.train.shield_penalty, keep_target=bool(self.shield_imitation))
                         self.buffer.extend(batch)
                         step_info, steps = self.learner.update_off_policy(
                             self.buffer.sample, self._updates_for(k), self.gradient_steps["critic"])

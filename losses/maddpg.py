@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives.utils import ValueEstimators, distance_loss
 
@@ -81,12 +83,32 @@ class MADDPGLoss(EpisodeLoss):
             masked)`` regresses onto the mean of ``y`` over the masked agents' actions as the
             replay buffer holds them given the rest: the coalition value of SQDDPG's critic.
             ``q_tot``, ``td_error`` and the actor update read ``Q`` of the whole joint action.
+        shield_imitation: coefficient of a term added to ``loss_actor`` that pulls ``pi(tau_i)``
+            towards the action a safety shield executed where it changed the proposal: the mean
+            of ``(pi(tau_i) - a^shield_i)^2`` over the changed decisions (0 = off; a mean over
+            them, not over all steps, so the weight does not shrink with how rarely it acts). Reads ``shield_action``
+            and ``shield_changed`` (``code_torchrl.shield_feedback`` writes them); logged as
+            ``imitation`` (an output key only when on). May be changed between updates (annealing).
 
     Output keys: ``loss_actor``, ``loss_value`` and detached diagnostics ``q_tot``,
     ``td_error`` and, on the updates that compute one, ``baseline``, ``advantage_mean``,
     ``advantage_std``; means over valid steps.
     """
 
+    @dataclass
+    class _AcceptedKeys(EpisodeLoss._AcceptedKeys):
+        """:class:`EpisodeLoss`'s keys and, read only with ``shield_imitation > 0``:
+
+        Attributes:
+            shield_action: the action the shield executed ``[E, T, n, 1]``.
+            shield_changed: whether it changed the actor's proposal ``[E, T, n, 1]`` (bool).
+        """
+
+        shield_action: NestedKey = ("agents", "shield_action")
+        shield_changed: NestedKey = ("agents", "shield_changed")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
     out_keys = ["loss_actor", "loss_value", "q_tot", "baseline", "advantage_mean", "advantage_std", "td_error"]
     critic_signature = "critic(state, joint_obs, joint_action, action_mask) -> [*, 1]"
     td_critic_input = ("[*, n, D + d + 1 (+ S with use_state)]: each agent's observation, its action (zero where "
@@ -111,6 +133,7 @@ class MADDPGLoss(EpisodeLoss):
         target_noise_clip: float = 0.5,
         lambda_return: float = 0.0,
         mask_dropout: float = 0.0,
+        shield_imitation: float = 0.0,
     ):
         check_loss_args(n_agents=n_agents, gamma=gamma, action_penalty=action_penalty, value_loss=value_loss)
         if not (math.isfinite(target_noise) and target_noise >= 0.0):
@@ -121,6 +144,8 @@ class MADDPGLoss(EpisodeLoss):
             raise ValueError(f"lambda_return={lambda_return!r} is invalid; allowed: a float in [0, 1]")
         if not 0.0 <= mask_dropout < 1.0:
             raise ValueError(f"mask_dropout={mask_dropout!r} is invalid; allowed: a float in [0, 1)")
+        if not (math.isfinite(shield_imitation) and shield_imitation >= 0.0):
+            raise ValueError(f"shield_imitation={shield_imitation!r} is invalid; allowed: a float >= 0")
         super().__init__()
         self.n_agents = n_agents
         self.gamma = float(gamma)
@@ -132,6 +157,9 @@ class MADDPGLoss(EpisodeLoss):
         self.target_noise, self.target_noise_clip = float(target_noise), float(target_noise_clip)
         self.lambda_return = float(lambda_return)
         self.mask_dropout = float(mask_dropout)
+        self.shield_imitation = float(shield_imitation)
+        if self.shield_imitation:
+            self.out_keys = [*self.out_keys, "imitation"]
         # a critic ensemble (models.CriticEnsemble, TD3's twin critics) answers with one
         # column per member: TD targets take their minimum, everything else member 0
         self.n_critics = int(getattr(critic, "n_members", 1))
@@ -244,6 +272,10 @@ class MADDPGLoss(EpisodeLoss):
         extra, diagnostics = self.actor_extras(batch, obs_j, loc, adv.detach() + b)
         if extra is not None:
             loss_actor = loss_actor + extra
+        if self.shield_imitation:
+            imitation = self._shield_imitation(tensordict, padded.mask, loc)
+            loss_actor = loss_actor + self.shield_imitation * imitation
+            diagnostics = {**diagnostics, "imitation": imitation.detach()}
 
         mask = batch.mask
         with torch.no_grad():
@@ -255,6 +287,20 @@ class MADDPGLoss(EpisodeLoss):
                     "advantage_std": masked_std(adv.detach(), mask),
                 })
         return TensorDict({"loss_actor": loss_actor, "loss_value": loss_value, **out}, batch_size=[])
+
+    def _extra_in_keys(self):
+        if not self.shield_imitation:
+            return ()
+        return (self.tensor_keys.shield_action, self.tensor_keys.shield_changed)
+
+    def _shield_imitation(self, tensordict: TensorDictBase, mask: torch.Tensor, loc: torch.Tensor) -> torch.Tensor:
+        """The mean of ``(pi(tau_i) - a^shield_i)^2`` over the changed decisions of the valid steps (``loc [N, n(, d)]``)."""
+        target = tensordict.get(self.tensor_keys.shield_action)[mask].reshape(loc.shape)
+        changed = tensordict.get(self.tensor_keys.shield_changed)[mask].reshape(loc.shape[:2]).to(loc.dtype)
+        err = (loc - target.to(loc.dtype)).pow(2)
+        if err.ndim > 2:
+            err = err.sum(-1)
+        return (changed * err).sum() / changed.sum().clamp_min(1.0)
 
     def _value_loss(self, batch: EpisodeBatch, obs_j, next_obs_j, next_loc, padded: EpisodeBatch):
         present = self._dropout_mask(batch.action, batch.mask.ndim)

@@ -140,3 +140,159 @@ def test_code_eval_flies_a_checkpoint_through_the_shield(tmp_path):
     assert isinstance(policy.module[-1], OneStepShield) and policy.module[-1].buffer == 2.0
     assert policy.module[-1].other_turns == 3
     assert not ActorPolicy.from_checkpoint(str(ckpt)).needs_env
+
+
+def test_the_shield_writes_its_proposal_what_it_changed_and_who_decided():
+    from code_torchrl.models import SHIELD_KEYS
+
+    env = SwarmAvoidanceEnv(n_uavs=3, n_obstacles=2, batch_size=[64], seed=5)
+    td = env.reset()
+    proposal = torch.rand(64, 3, 1) * 2.4 - 1.2  # partly outside the box: the proposal is kept clamped
+    td["agents", "action"] = proposal.clone()
+    out = OneStepShield.for_env(env, buffer=30.0)(td)
+    changed = out[SHIELD_KEYS["changed"]]
+    assert changed.dtype == torch.bool and changed.shape == (64, 3, 1) and bool(changed.any())
+    torch.testing.assert_close(out[SHIELD_KEYS["proposed"]], proposal.clamp(-1, 1))
+    assert bool(out[SHIELD_KEYS["deciding"]].all())  # nobody has arrived at the reset
+    kept = ~changed
+    assert torch.equal(out["agents", "action"][kept], proposal[kept])
+    assert not torch.equal(out["agents", "action"][changed], proposal.clamp(-1, 1)[changed])
+
+
+def test_the_shields_share_counts_changed_decisions_of_each_first_episode():
+    from code_torchrl.evaluation import SHIELD_COUNTS, shield_counts, shield_share
+    from code_torchrl.models import SHIELD_KEYS
+
+    # two rows, three steps, two UAVs; row 0 ends after step 1 (its step 2 belongs to the next episode)
+    changed = torch.tensor([[[1, 0], [0, 0], [1, 1]], [[0, 0], [1, 0], [0, 0]]], dtype=torch.bool).unsqueeze(-1)
+    deciding = torch.tensor([[[1, 1], [1, 0], [1, 1]], [[1, 1], [1, 1], [1, 1]]], dtype=torch.bool).unsqueeze(-1)
+    proposed = torch.zeros(2, 3, 2, 1)
+    action = torch.where(changed, torch.tensor(0.5), proposed)
+    steps = TensorDict({SHIELD_KEYS["changed"]: changed, SHIELD_KEYS["deciding"]: deciding,
+                        SHIELD_KEYS["proposed"]: proposed, ("agents", "action"): action}, batch_size=[2, 3])
+    valid = torch.tensor([[True, True, False], [True, True, True]])
+    counts = shield_counts(steps, valid)
+    assert list(counts) == list(SHIELD_COUNTS)
+    assert counts["shield_changed"].tolist() == [1, 1] and counts["shield_decisions"].tolist() == [3, 6]
+    assert counts["shield_correction"].tolist() == [0.5, 0.5]
+    assert shield_share(*counts.values()) == {"shield_share": 2 / 9, "shield_change": 0.5}
+    assert shield_counts(TensorDict({("agents", "action"): action}, batch_size=[2, 3]), valid) is None
+
+
+def test_any_planner_flies_through_the_shield_in_code_eval_with_its_share(tmp_path):
+    from code_torchrl.evaluate import EvalError, run_evaluation
+    from test_eval import eval_cfg
+
+    cfg = eval_cfg(tmp_path, "policies=[straight,shield:straight]", "episodes=8", "batch_envs=8", "shield_buffer=6")
+    results = run_evaluation(cfg)["results"]
+    plain, shielded = results["straight"], results["straight+shield"]
+    assert "shield_share" not in plain and 0.0 < shielded["shield_share"] < 1.0 and shielded["shield_change"] > 0.0
+    assert shielded["success_rate"] > plain["success_rate"]  # the straight path collides in every episode alone
+    table = (tmp_path / "table.md").read_text().splitlines()
+    assert table[2].endswith("| – |") and f"{shielded['shield_share']:.2%}" in table[3]
+    with pytest.raises(EvalError, match="policy 'last:straight' is invalid: last: names a checkpoint's final actor"):
+        run_evaluation(eval_cfg(tmp_path / "x", "policies=[last:straight]", "episodes=2"))
+
+
+def test_shield_feedback_replays_the_proposal_with_its_penalty_and_keeps_the_target():
+    from code_torchrl.models import SHIELD_KEYS
+    from code_torchrl.shield_feedback import SHIELD_TARGET_KEYS, shield_feedback
+
+    changed = torch.tensor([[True, False, False], [True, True, True]]).reshape(1, 2, 3, 1)
+    batch = TensorDict({("agents", "action"): torch.full((1, 2, 3, 1), 0.5),
+                        SHIELD_KEYS["proposed"]: torch.full((1, 2, 3, 1), -0.25), SHIELD_KEYS["changed"]: changed,
+                        ("next", "agents", "reward"): torch.ones(1, 2, 3, 1)}, batch_size=[1, 2])
+    shield_feedback(batch, penalty=3.0, keep_target=True)
+    assert torch.equal(batch["agents", "action"], torch.full((1, 2, 3, 1), -0.25))
+    assert torch.equal(batch[SHIELD_TARGET_KEYS["target"]], torch.full((1, 2, 3, 1), 0.5))
+    torch.testing.assert_close(batch["next", "agents", "reward"][0, :, :, 0],
+                               torch.tensor([[0.0, 0.0, 0.0], [-2.0, -2.0, -2.0]]))  # 1 - 3 * share, one team value
+    with pytest.raises(ValueError, match="the batch holds no shield output"):
+        shield_feedback(TensorDict({("agents", "action"): torch.zeros(1, 2, 3, 1)}, batch_size=[1, 2]), penalty=1.0)
+
+
+@pytest.mark.usefixtures("seeded_quiet_losses")
+def test_the_imitation_term_pulls_the_proposal_towards_the_shields_correction_where_it_acted():
+    from code_torchrl.losses import MADDPGLoss
+    from code_torchrl.models import CentralCritic, GRUActor
+    from test_loss_code import OBS, S, V, make_batch
+
+    torch.manual_seed(0)
+    batch = make_batch(n=3)
+    E, T = batch.shape
+    batch["agents", "shield_action"] = torch.ones(E, T, 3, 1)
+    changed = torch.zeros(E, T, 3, 1, dtype=torch.bool)
+    changed[..., 0, :] = True  # only agent 0's proposals were changed
+    batch["agents", "shield_changed"] = changed
+
+    def actor_grad(weight):
+        torch.manual_seed(1)
+        actor = GRUActor(OBS, 3)
+        loss = MADDPGLoss(actor, CentralCritic(3, V * 8, S), n_agents=3, shield_imitation=weight)
+        out = loss(batch)
+        out["loss_actor"].backward()
+        return out, torch.cat([p.grad.flatten() for p in loss.actor_network_params.values(True, True)])
+
+    plain, g0 = actor_grad(0.0)
+    pulled, g1 = actor_grad(2.0)
+    assert "imitation" not in plain.keys() and float(pulled["imitation"]) > 0.0
+    assert not torch.allclose(g0, g1)
+    torch.manual_seed(1)
+    actor = GRUActor(OBS, 3)
+    loss = MADDPGLoss(actor, CentralCritic(3, V * 8, S), n_agents=3, shield_imitation=1000.0)
+    before = float(loss(batch)["imitation"])
+    optimiser = torch.optim.SGD(actor.parameters(), lr=1e-4)
+    for _ in range(5):  # the term dominates loss_actor: descending it brings agent 0's proposals to the correction
+        optimiser.zero_grad()
+        loss(batch)["loss_actor"].backward()
+        optimiser.step()
+    assert float(loss(batch)["imitation"]) < 0.9 * before
+    loss = MADDPGLoss(GRUActor(OBS, 3), CentralCritic(3, V * 8, S), n_agents=3, shield_imitation=1.0)
+    assert ("agents", "shield_action") in loss.in_keys and ("agents", "shield_changed") in loss.in_keys
+    batch["agents", "shield_changed"] = torch.zeros_like(changed)  # nothing changed: nothing to imitate
+    assert float(loss(batch)["imitation"]) == 0.0
+    with pytest.raises(ValueError, match="shield_imitation=-1.0 is invalid"):
+        MADDPGLoss(GRUActor(OBS, 3), CentralCritic(3, V * 8, S), n_agents=3, shield_imitation=-1.0)
+
+
+def test_shield_feedback_options_need_the_shield_and_an_off_policy_learner(tmp_path):
+    with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
+        penalty = compose("config", overrides=["env=3u2o", "train.shield_penalty=2", f"run_dir={tmp_path}",
+                                               "train.num_envs=2", "train.eval_episodes=2"])
+        imitation = compose("config", overrides=["env=3u2o", "algo.shield_imitation=1", f"run_dir={tmp_path}",
+                                                 "train.num_envs=2", "train.eval_episodes=2"])
+        negative = compose("config", overrides=["train.shield_penalty=-1"])
+        anneal = compose("config", overrides=["env=3u2o", "train.shield_anneal_episodes=10", f"run_dir={tmp_path}",
+                                              "train.num_envs=2", "train.eval_episodes=2"])
+    with pytest.raises(ConfigError, match="train.shield_anneal_episodes=10 needs train.shield=true"):
+        Trainer(anneal)
+    with pytest.raises(ConfigError, match="train.shield_penalty=2.0 needs train.shield=true"):
+        Trainer(penalty)
+    with pytest.raises(ConfigError, match="algo.shield_imitation=1.0 needs train.shield=true"):
+        Trainer(imitation)
+    with pytest.raises(ConfigError, match="train.shield_penalty=-1.0 is invalid"):
+        validate(negative)
+
+
+def test_an_annealed_shield_flies_whole_episodes_at_its_chance_and_needs_is_init():
+    from code_torchrl.models import SHIELD_KEYS
+
+    env = SwarmAvoidanceEnv(n_uavs=3, n_obstacles=2, batch_size=[256], seed=5)
+    td = env.reset()
+    td["agents", "action"] = torch.rand(256, 3, 1) * 2 - 1
+    shield = OneStepShield.for_env(env, buffer=30.0)
+    always = shield(td.clone())[SHIELD_KEYS["changed"]]
+    shield.fly_probability = 0.0
+    with pytest.raises(ValueError, match="fly_probability < 1 needs the env's root 'is_init'"):
+        shield(td.clone().exclude("is_init"))
+    start = td.clone().set("is_init", torch.ones(256, 1, dtype=torch.bool))
+    never = shield(start.clone())
+    assert not never[SHIELD_KEYS["changed"]].any() and torch.equal(never["agents", "action"], td["agents", "action"])
+    shield.fly_probability = 0.5
+    torch.manual_seed(0)
+    first = shield(start.clone())[SHIELD_KEYS["changed"]]
+    flown = shield._flying.clone()
+    assert 0.3 < float(flown.float().mean()) < 0.7
+    assert torch.equal(first, always & flown.view(-1, 1, 1))
+    later = start.clone().set("is_init", torch.zeros(256, 1, dtype=torch.bool))  # same episodes: same rows flown
+    assert torch.equal(shield(later)[SHIELD_KEYS["changed"]], first)

@@ -93,11 +93,12 @@ class Learner:
             **fields,
         )
 
-    def shield(self, shield: TensorDictModuleBase) -> None:
+    def shield(self, shield: TensorDictModuleBase, evaluation: TensorDictModuleBase | None = None) -> None:
         """Both policies act through ``shield`` (e.g. :class:`~code_torchrl.models.OneStepShield`)
-        after the actor and the exploration: the collector stores the shielded actions."""
+        after the actor and the exploration, the evaluating one through ``evaluation`` if given
+        (a collection shield on a schedule of its own): the collector stores the shielded actions."""
         self.policy = TensorDictSequential(self.policy, shield)
-        self.eval_policy = TensorDictSequential(self.eval_policy, shield)
+        self.eval_policy = TensorDictSequential(self.eval_policy, shield if evaluation is None else evaluation)
 
     def update(self, batch: TensorDictBase, groups: Sequence[str] | None = None,
                targets: bool = True) -> dict[str, float]:

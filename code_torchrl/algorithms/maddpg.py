@@ -53,6 +53,8 @@ class MADDPGConfig(OffPolicyConfig):
     # probability that each agent's action is masked out of a critic training row (MADDPGLoss):
     # trains the masked queries of CoDe's counterfactual baseline; 0 = off
     mask_dropout: float = 0.0
+    # pull the actor's proposal towards the shield's correction where it changed it (train.shield=true)
+    shield_imitation: float = 0.0
 
     def check(self) -> None:
         super().check()
@@ -69,6 +71,7 @@ class MADDPGConfig(OffPolicyConfig):
         check(self.critic_depth >= 1, "algo.critic_depth", self.critic_depth, "an int >= 1")
         check(0.0 <= self.lambda_return <= 1.0, "algo.lambda_return", self.lambda_return, "[0, 1]")
         check(0.0 <= self.mask_dropout < 1.0, "algo.mask_dropout", self.mask_dropout, "a float in [0, 1)")
+        check(self.shield_imitation >= 0.0, "algo.shield_imitation", self.shield_imitation, "a float >= 0")
 
     def actor_spec(self, task: TaskSpec) -> ActorSpec:
         return dataclasses.replace(super().actor_spec(task), encoder=self.actor_encoder)
@@ -96,7 +99,8 @@ class MADDPGConfig(OffPolicyConfig):
         """Keyword arguments of :class:`~code_torchrl.losses.MADDPGLoss` (and CoDe's) from this config."""
         return dict(gamma=self.gamma, action_penalty=self.action_penalty, target_actor=self.target_actor,
                     target_noise=self.target_noise, target_noise_clip=self.target_noise_clip,
-                    lambda_return=self.lambda_return, mask_dropout=self.mask_dropout)
+                    lambda_return=self.lambda_return, mask_dropout=self.mask_dropout,
+                    shield_imitation=self.shield_imitation)
 
     def build(self, task: TaskSpec, exploration: ExplorationConfig) -> Learner:
         actor, explore = self.actor_and_exploration(task, exploration)

@@ -42,7 +42,7 @@ from .exploration import (
 )
 from .set_critic import CRITIC_ENCODERS, SetCritic
 from .set_encoder import SetEncoder
-from .shield import OneStepShield
+from .shield import SHIELD_KEYS, OneStepShield
 from .features import FEATURES, ClosestApproachFeatures, EgoFrameFeatures, StepMarginFeatures, make_features
 
 __all__ = [
@@ -67,6 +67,7 @@ __all__ = [
     "GRUActor",
     "GRUActorNet",
     "OneStepShield",
+    "SHIELD_KEYS",
     "SetCritic",
     "SetEncoder",
     "ShapleyCritic",

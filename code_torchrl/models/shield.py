@@ -26,7 +26,14 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["OneStepShield"]
+__all__ = ["SHIELD_KEYS", "OneStepShield"]
+
+#: what the shield writes beside the action, per UAV ``[*, n, 1]``: the actor's proposal (clamped
+#: to the action box), whether the shield changed it, and whether the UAV decided at all (an
+#: arrived UAV hovers); the evaluations count the shield's share from them, and a learner may
+#: replay the proposal
+SHIELD_KEYS = {"proposed": ("agents", "proposed_action"), "changed": ("agents", "shield_changed"),
+               "deciding": ("agents", "deciding")}
 
 
 class OneStepShield(TensorDictModuleBase):
@@ -36,8 +43,8 @@ class OneStepShield(TensorDictModuleBase):
     ``candidates``: how many turns from full left to full right are checked besides the
     actor's; ``buffer``: metres kept beyond ``d_v2v`` / ``d_obs``; ``other_turns``: turns of each
     sensed UAV checked (1: it keeps its velocity; ``k > 1``: ``k`` turns from full left to full
-    right, the nearest approach counts). After a call, ``last_overridden`` counts the UAV
-    decisions the shield changed.
+    right, the nearest approach counts). Besides the action it writes :data:`SHIELD_KEYS`; after a
+    call, ``last_overridden`` counts the UAV decisions the shield changed.
     """
 
     def __init__(self, rules, n_agents: int, n_obstacles: int, *, candidates: int = 21, buffer: float = 1.0,
@@ -51,7 +58,7 @@ class OneStepShield(TensorDictModuleBase):
             raise ValueError(f"other_turns={other_turns!r} is invalid; allowed: an int >= 1")
         self.rules, self.buffer, self.n_others = rules, float(buffer), int(n_agents) - 1
         self.in_keys = [("agents", "observation"), ("agents", "action")]
-        self.out_keys = [("agents", "action")]
+        self.out_keys = [("agents", "action"), *SHIELD_KEYS.values()]
         safe = [rules.d_v2v] * (int(n_agents) - 1) + [rules.d_obs] * int(n_obstacles)
         self.register_buffer("safe_distance", torch.tensor(safe))  # per sensed row after the ego's
         self.register_buffer("turns", torch.linspace(-1.0, 1.0, candidates))
@@ -61,6 +68,11 @@ class OneStepShield(TensorDictModuleBase):
         self.register_buffer("other_rotations", torch.stack([torch.stack([cos, -sin], -1),
                                                              torch.stack([sin, cos], -1)], -2))
         self.last_overridden = 0
+        # the chance that the shield flies an episode (a training schedule may anneal it out): drawn
+        # per environment row when its episode starts (root "is_init"); rows it does not fly keep
+        # the actor's action
+        self.fly_probability = 1.0
+        self._flying: torch.Tensor | None = None
 
     @classmethod
     def for_env(cls, env, buffer: float = 1.0, candidates: int = 21, other_turns: int = 1) -> "OneStepShield":
@@ -104,6 +116,10 @@ class OneStepShield(TensorDictModuleBase):
     def correct(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(the shielded action [*, n, 1], which UAV decisions it changed [*, n] bool) on plain tensors:
         ``observation`` [*, n, V, 4, 2] (any leading dimensions; ``n`` may be 1: one UAV onboard)."""
+        return self._correct(observation, action)[:2]
+
+    def _correct(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """:meth:`correct`'s action and changed decisions, then the UAVs that decide (not arrived) [*, n]."""
         actor = action[..., 0].clamp(-1.0, 1.0)
         turns = torch.cat([actor.unsqueeze(-1), self.turns.expand(*actor.shape, -1)], -1)  # [*, n, 1 + K]
         heading, active = self.rules.heading_of(observation[..., 0, 1, :])
@@ -115,9 +131,32 @@ class OneStepShield(TensorDictModuleBase):
         choice = torch.where(safe.any(-1), nearest, margins[-1].argmax(-1))
         keep = safe[..., 0] | ~active  # an arrived UAV hovers; its action is ignored
         chosen = turns.gather(-1, choice.unsqueeze(-1))
-        return torch.where(keep.unsqueeze(-1), action, chosen), ~keep
+        return torch.where(keep.unsqueeze(-1), action, chosen), ~keep, active
+
+    def flying(self, tensordict: TensorDictBase, like: torch.Tensor) -> torch.Tensor | None:
+        """``[B, 1, 1]``: the rows whose episode the shield flies under ``fly_probability`` < 1 (``None``: all)."""
+        if self.fly_probability >= 1.0:
+            self._flying = None
+            return None
+        start = tensordict.get("is_init", None)
+        rows = like.shape[0]
+        if start is None or like.ndim != 3:
+            raise ValueError("OneStepShield: fly_probability < 1 needs the env's root 'is_init' [B, 1] and "
+                             f"actions [B, n, 1]; got actions of shape {tuple(like.shape)}")
+        draw = torch.rand(rows, device=like.device) < self.fly_probability
+        if self._flying is None or self._flying.shape[0] != rows:
+            self._flying = draw
+        self._flying = torch.where(start.reshape(rows).to(torch.bool), draw, self._flying)
+        return self._flying.view(rows, 1, 1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action, changed = self.correct(tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1]))
+        proposed = tensordict.get(self.in_keys[1])
+        action, changed, active = self._correct(tensordict.get(self.in_keys[0]), proposed)
+        flying = self.flying(tensordict, proposed)
+        if flying is not None:
+            action, changed = torch.where(flying, action, proposed), changed & flying[..., 0]
         self.last_overridden = int(changed.sum())
+        tensordict.set(SHIELD_KEYS["proposed"], proposed.clamp(-1.0, 1.0))
+        tensordict.set(SHIELD_KEYS["changed"], changed.unsqueeze(-1))
+        tensordict.set(SHIELD_KEYS["deciding"], active.unsqueeze(-1))
         return tensordict.set(self.out_keys[0], action)

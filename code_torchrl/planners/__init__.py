@@ -19,7 +19,7 @@ from __future__ import annotations
 from typing import Any
 
 from .apf import APFPolicy
-from .base import ActorPolicy, Policy, RandomPolicy, StraightPolicy, base_env
+from .base import ActorPolicy, Policy, RandomPolicy, ShieldedPolicy, StraightPolicy, base_env
 from .e2coop import E2CoopPolicy
 from .orca import ORCAPolicy  # imports fine without RVO2; constructing one needs it
 
@@ -37,5 +37,5 @@ def make_planner(name: str, **kwargs: Any) -> Policy:
     return builder(**kwargs)
 
 
-__all__ = ["Policy", "ActorPolicy", "E2CoopPolicy", "ORCAPolicy", "APFPolicy", "StraightPolicy", "RandomPolicy",
+__all__ = ["Policy", "ActorPolicy", "ShieldedPolicy", "E2CoopPolicy", "ORCAPolicy", "APFPolicy", "StraightPolicy", "RandomPolicy",
            "PLANNERS", "make_planner", "base_env"]

@@ -170,3 +170,32 @@ class ActorPolicy(Policy):
         B, n = tensordict.get(("agents", "observation")).shape[:2]
         self.last_planned = B * n
         return out
+
+
+class ShieldedPolicy(Policy):
+    """Any policy (a planner, or an actor's :class:`ActorPolicy` without a shield) flown through
+    :class:`~code_torchrl.models.OneStepShield`, built from the bound env's rules: so a
+    non-learning policy through the shield can be set beside a learned one through it."""
+
+    needs_env = True
+
+    def __init__(self, inner: Policy, buffer: float = 1.0, other_turns: int = 1) -> None:
+        super().__init__()
+        self.inner, self.buffer, self.other_turns = inner, float(buffer), int(other_turns)
+        self.in_keys, self.out_keys = list(inner.in_keys), list(inner.out_keys)
+        self.name = f"{inner.name}+shield"
+        self.shield: OneStepShield | None = None
+
+    def bind(self, env: Any) -> "Policy":
+        super().bind(env)
+        if self.inner.needs_env:
+            self.inner.bind(env)
+        self.shield = OneStepShield.for_env(self.env, buffer=self.buffer, other_turns=self.other_turns)
+        return self
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.shield is None:
+            self._require_env()
+        tensordict = self.shield(self.inner(tensordict))
+        self.last_planned = self.inner.last_planned
+        return tensordict
