@@ -109,6 +109,9 @@ class TrainConfig:
     # > 0: the chance that the shield flies a training episode falls linearly from 1 to 0 at this
     # episode (validation and test keep it), so the actor meets its own mistakes late in training
     shield_anneal_episodes: int = 0
+    # > 0: potential-based shaping of the training episodes' team reward by the swept safety margins
+    # (code_torchrl.shield_feedback.MarginShaping, this weight per UAV and kind at the safety distance)
+    margin_shaping: float = 0.0
     # a code-train checkpoint whose networks (actor, critics, targets, as its run ended) start this
     # run, with fresh optimisers and an empty replay buffer: a curriculum stage, a fine-tuning
     init_from: str = ""
@@ -242,7 +245,7 @@ HASH_NEUTRAL: dict[str, Any] = {"algo.policy_delay": 1, "algo.buffer_steps": 0, 
                                  "train.shield_other_turns": 1, "algo.critic_own_action": "heads",
                                  "env.backend": "torch", "algo.target_entropy_weight": None, "algo.alpha_lr": 0.01,
                                  "train.shield_penalty": 0.0, "algo.shield_imitation": 0.0,
-                                 "train.shield_anneal_episodes": 0}
+                                 "train.shield_anneal_episodes": 0, "train.margin_shaping": 0.0}
 
 
 def config_hash(cfg: Any) -> str:
@@ -354,6 +357,7 @@ def validate(cfg: Any) -> None:
     _check(cfg.train.shield_buffer >= 0.0, "train.shield_buffer", cfg.train.shield_buffer, "a float >= 0 (metres)")
     _check(cfg.train.shield_other_turns >= 1, "train.shield_other_turns", cfg.train.shield_other_turns, "an int >= 1")
     _check(cfg.train.shield_penalty >= 0.0, "train.shield_penalty", cfg.train.shield_penalty, "a float >= 0")
+    _check(cfg.train.margin_shaping >= 0.0, "train.margin_shaping", cfg.train.margin_shaping, "a float >= 0")
     _check(cfg.train.shield_anneal_episodes >= 0, "train.shield_anneal_episodes", cfg.train.shield_anneal_episodes,
            "an int >= 0 (0: the shield flies every training episode)")
     _check(cfg.train.safety_margin >= 0.0, "train.safety_margin", cfg.train.safety_margin, "a float >= 0 (metres)")

@@ -45,7 +45,7 @@ from code_torchrl.config import ConfigError, composition_error, register_configs
 from code_torchrl.environment import make_env
 from code_torchrl.evaluation import evaluate, shield_counts, shield_share, summarise
 from code_torchrl.models import CategoricalGRUActor, OneStepShield
-from code_torchrl.shield_feedback import shield_feedback
+from code_torchrl.shield_feedback import MarginShaping, shield_feedback
 from code_torchrl.runfolder import CHECKPOINT, LEGACY_BUFFER, SUMMARY, RunFolder, buffer_name, remove_if_empty
 from code_torchrl.runtime import peak_memory_mb, retain_freed_memory
 from code_torchrl.trained_actor import load_networks
@@ -161,6 +161,14 @@ class Trainer:
             # annealed out of collection only: validation and test fly through it as deployed
             self.collection_shield = shield() if cfg.train.shield_anneal_episodes else deployed
             self.learner.shield(self.collection_shield, evaluation=deployed)
+        self.shaping = None
+        if cfg.train.margin_shaping:
+            if self.learner.on_policy:
+                raise ConfigError(f"train.margin_shaping={cfg.train.margin_shaping} is invalid with algo={cfg.algo.name}: "
+                                  "it shapes the replayed episodes of an off-policy learner")
+            base = self.val_env.base_env  # the task's distances, not train.safety_margin's widened ones
+            self.shaping = MarginShaping(base.rules, base.n_uavs, base.n_obstacles, cfg.train.margin_shaping,
+                                         gamma=float(cfg.algo.gamma))
         if cfg.train.shield_anneal_episodes and (not cfg.train.shield or cfg.train.collector_workers):
             raise ConfigError(f"train.shield_anneal_episodes={cfg.train.shield_anneal_episodes} needs train.shield=true "
                               "and train.collector_workers=0 (the schedule is set on this process's policy)")
@@ -403,6 +411,8 @@ class Trainer:
                     else:
                         if cfg.train.shield_penalty or self.shield_imitation:
                             shield_feedback(batch, cfg.train.shield_penalty, keep_target=bool(self.shield_imitation))
+                        if self.shaping is not None:
+                            self.shaping(batch)
                         self.buffer.extend(batch)
                         step_info, steps = self.learner.update_off_policy(
                             self.buffer.sample, self._updates_for(k), self.gradient_steps["critic"])

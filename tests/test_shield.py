@@ -296,3 +296,30 @@ def test_an_annealed_shield_flies_whole_episodes_at_its_chance_and_needs_is_init
     assert torch.equal(first, always & flown.view(-1, 1, 1))
     later = start.clone().set("is_init", torch.zeros(256, 1, dtype=torch.bool))  # same episodes: same rows flown
     assert torch.equal(shield(later)[SHIELD_KEYS["changed"]], first)
+
+
+def test_margin_shaping_is_a_potential_difference_that_telescopes_over_an_episode():
+    """sum_t gamma^t F_t = -Phi(s_0) over an episode that terminates: the shaping moves values, not choices."""
+    from code_torchrl.shield_feedback import MarginShaping
+
+    env = SwarmAvoidanceEnv(n_uavs=3, n_obstacles=2, batch_size=[32], seed=3)
+    torch.manual_seed(0)
+    rollout = env.rollout(60, break_when_any_done=False)
+    done = rollout["next", "done"].squeeze(-1)
+    first = done.float().argmax(-1)
+    steps = torch.arange(60)
+    batch = rollout.clone()
+    batch["collector", "mask"] = steps <= first[:, None]  # each row's first episode, as the collector pads it
+    shaping = MarginShaping(env.rules, 3, 2, weight=2.0, gamma=0.9)
+    before = batch["next", "agents", "reward"].clone()
+    shaping(batch)
+    added = (batch["next", "agents", "reward"] - before)[..., 0, 0]  # [B, T], one team value
+    assert torch.equal(added[~batch["collector", "mask"]], torch.zeros_like(added[~batch["collector", "mask"]]))
+    terminated = rollout["next", "terminated"].squeeze(-1)[torch.arange(32), first]
+    assert int(terminated.sum()) >= 8  # collisions and exits end most random flights
+    discounted = (added * 0.9 ** steps).sum(-1)
+    phi0 = shaping.potential(rollout["state"][:, 0])
+    torch.testing.assert_close(discounted[terminated], -phi0[terminated], atol=1e-4, rtol=1e-4)
+    assert bool((shaping.potential(rollout["state"]) < 0).any())  # the random flights come close to something
+    with pytest.raises(ValueError, match="weight=0.0, width=10.0, gamma=0.9 are invalid"):
+        MarginShaping(env.rules, 3, 2, weight=0.0, gamma=0.9)
