@@ -55,7 +55,19 @@ class EpisodeReplayBuffer:
         self.buffer.extend(episodes)
 
     def sample(self) -> TensorDictBase:
-        return self.buffer.sample()
+        """``batch_episodes`` random episodes ``[E, T]``, cut to the longest of them (``T`` <= horizon).
+
+        Rows are stored padded to the horizon, but an update need not pay for the steps after
+        the longest sampled episode's end: the recurrent actor is causal and every other part of
+        the losses reads valid steps only, so the columns cut are padding in every row.
+        """
+        batch = self.buffer.sample()
+        mask = batch.get(MASK_KEY, None)
+        if mask is not None and mask.ndim == 2 and batch.shape[1] > 1:
+            longest = int(mask.any(0).nonzero().max()) + 1 if bool(mask.any()) else 1
+            if longest < batch.shape[1]:
+                batch = batch[:, :longest]
+        return batch
 
     def episodes(self) -> TensorDictBase:
         """Every held episode, ``[len(self), horizon]`` padded rows in storage order."""

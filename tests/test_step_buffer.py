@@ -38,9 +38,9 @@ def test_a_sample_is_the_episode_buffers_sample_cut_to_its_longest_episode():
         torch.manual_seed(seed)
         b = steps.sample()
         T = b.shape[1]
-        assert T == int(a[MASK_KEY].sum(1).max())
+        assert T == int(b[MASK_KEY].sum(1).max()) and bool(b[MASK_KEY][:, -1].any())
         assert set(b.keys(True, True)) == {"x", ("next", "y"), MASK_KEY}
-        assert (a[:, :T] == b).all() and not a[MASK_KEY][:, T:].any()
+        assert a.shape == b.shape and (a == b).all()  # both cut to the longest sampled episode
 
 
 def test_only_valid_steps_take_room_and_the_oldest_episodes_leave_first():

@@ -82,7 +82,8 @@ class Learner:
             eval_policy=make_policy(actor),
             exploration=exploration,
             loss=loss,
-            optimizers={name: torch.optim.Adam(params, lr=lrs[name]) for name, params in parameters.items()},
+            # fused: one kernel for every parameter of a group (on CPU too); the loop over tensors costs more
+            optimizers={name: torch.optim.Adam(params, lr=lrs[name], fused=True) for name, params in parameters.items()},
             parameters=parameters,
             target_updater=target_updater,
             grad_clip=grad_clip,
@@ -121,7 +122,8 @@ class Learner:
         total.backward()
         info = {key: float(out[key].detach()) for key in out.keys()}
         for name in groups:
-            info[f"grad_norm_{name}"] = float(torch.nn.utils.clip_grad_norm_(self.parameters[name], self.grad_clip))
+            info[f"grad_norm_{name}"] = float(torch.nn.utils.clip_grad_norm_(self.parameters[name], self.grad_clip,
+                                                                               foreach=True))
         for name in groups:
             self.optimizers[name].step()
         if targets and self.target_updater is not None:
