@@ -17,10 +17,9 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from code_torchrl.models.exploration import epsilon_mixed_probs
 
 from .episode import EpisodeLoss
-from .ops import check_loss_args, pad_valid, td_lambda_targets
+from .ops import check_loss_args, epsilon_mixed_probs, pad_valid, td_lambda_targets
 
 __all__ = ["ComaLoss"]
 

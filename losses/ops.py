@@ -17,6 +17,7 @@ from torchrl.objectives.value.functional import td0_return_estimate
 __all__ = [
     "VALUE_LOSSES",
     "check_loss_args",
+    "epsilon_mixed_probs",
     "ActionSampler",
     "uniform_action_sampler",
     "expand_mask",
@@ -283,3 +284,15 @@ def coalition_counterfactuals(
 
 
 # ------------------------------------------------------------- episode batch
+
+
+def epsilon_mixed_probs(logits: torch.Tensor, eps: torch.Tensor | float) -> torch.Tensor:
+    """The epsilon-mixed categorical policy ``(1 - eps) softmax(logits) + eps / U`` over the last dim.
+
+    What :class:`~code_torchrl.losses.ComaLoss` evaluates as the policy that acted; a collector
+    must sample from the same (``code_torchrl.models.CategoricalExploration`` does, checked by
+    ``tests/test_import_graph.py``: the networks and the objectives share no code). ``eps`` is a
+    float or a tensor broadcastable to ``logits[..., :1]``.
+    """
+    probs = torch.softmax(logits, -1)
+    return (1 - eps) * probs + eps / logits.shape[-1]

@@ -22,8 +22,6 @@ from torchrl.modules import set_recurrent_mode
 from torchrl.objectives.multiagent import MAPPOLoss
 from torchrl.objectives.utils import ValueEstimators
 
-from code_torchrl.models.exploration import GaussianSampler
-
 from .ops import check_loss_args
 
 __all__ = ["EpisodePPOLoss"]
@@ -33,6 +31,10 @@ MASK_KEY = ("collector", "mask")
 
 class EpisodePPOLoss(MAPPOLoss):
     """Clipped PPO with the recurrent actor ``loc = π(τ_i)`` and the Gaussian ``N(loc, σ²)`` of ``sampler``.
+
+    ``sampler``: any module whose ``std`` ``[d]`` is the Gaussian's standard deviation (a tensor
+    of learned parameters, trained with the actor), e.g. ``code_torchrl.models.GaussianSampler``,
+    the collector's; it becomes a submodule, so the loss's state dict saves it.
 
     The data is a batch of padded episodes ``[E, T]`` (one episode per row, as the collector
     yields them), with ``("agents", "action")`` the sample the policy drew. :meth:`prepare`
@@ -57,7 +59,7 @@ class EpisodePPOLoss(MAPPOLoss):
         self,
         actor: nn.Module,
         critic: TensorDictModule,
-        sampler: GaussianSampler,
+        sampler: nn.Module,
         *,
         n_agents: int,
         gamma: float = 0.99,

@@ -158,3 +158,25 @@ def test_every_module_imports_first():
     )
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert proc.returncode == 0, proc.stdout + proc.stderr[-2000:]
+
+
+def test_the_losses_stand_alone():
+    """``losses/`` is what other TorchRL projects take: it imports nothing of the project's outside
+    ``losses/`` and ``envs/``, directly or through what it imports."""
+    edges, _ = graph()
+    for module in edges:
+        if module.startswith("code_torchrl.losses"):
+            outside = sorted(m for m in edges[module] if not m.startswith(("code_torchrl.losses", "code_torchrl.envs")))
+            assert not outside, f"{module} imports {outside}"
+
+
+def test_coma_evaluates_the_policy_the_collector_samples():
+    """The two copies of the epsilon-mixed policy (one per layer, which share no code) agree."""
+    import torch
+
+    from code_torchrl.losses.ops import epsilon_mixed_probs as evaluated
+    from code_torchrl.models import epsilon_mixed_probs as sampled
+
+    logits = torch.randn(4, 3, 11)
+    for eps in (0.0, 0.3, torch.rand(4, 3, 1)):
+        assert torch.equal(evaluated(logits, eps), sampled(logits, eps))
