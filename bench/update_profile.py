@@ -45,7 +45,7 @@ PARTS = ("actor_rollout", "_value_loss", "q_with_own_actions", "update_baseline"
 parts = dict.fromkeys(PARTS, 0.0)
 loss = learner.loss
 def timed(table, name, function):
-    """``function`` adding its CPU time to ``table[name]`` (the outermost call of nested ones counts)."""
+    # ``function`` adding its CPU time to ``table[name]`` (the outermost call of nested ones counts)
     def call(*args, **kwargs):
         t = time.process_time()
         try:
