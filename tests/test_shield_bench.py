@@ -33,3 +33,13 @@ def test_bad_arguments_are_one_line_errors(tmp_path):
         bench.main([str(tmp_path / "x.pt"), "--buffers", "-1"])
     with pytest.raises(SystemExit, match="is not a file"):
         bench.main([str(tmp_path / "x.pt")])
+
+
+def test_other_episodes_and_the_shields_share(tmp_path):
+    ckpt = write_untrained_checkpoint(tmp_path / "checkpoint.pt", env="2u1o")
+    results = bench.measure([str(ckpt)], [1.0], straight=False, seed=30000000, episodes=7)
+    shielded, alone = results[("best", "shield 1 m")][0], results[("best", "none")][0]
+    assert "shield_share" in shielded and "shield_share" not in alone
+    assert "| best | none | 1 |" in bench.table(results) and " – |" in bench.table(results)
+    with pytest.raises(SystemExit, match="--episodes 0 is invalid"):
+        bench.main([str(ckpt), "--seed", "1", "--episodes", "0"])
