@@ -3,6 +3,7 @@
 #   make train   train CoDe on 2U1O with the small default budget (extra Hydra overrides: ARGS="seed=1 env=3u2o")
 #   make test    run the test suite (extra pytest flags: PYTEST_ARGS="-m 'not slow' -x")
 #   make bench   run the benchmarks in bench/ (extra flags: ARGS=...)
+#   make lint    check the code with ruff (the rules in pyproject.toml)
 #   make venv    create/update .venv (done automatically by the targets above)
 #   make clean   remove build and test artefacts; `make distclean` also removes .venv
 #
@@ -22,7 +23,7 @@ ARGS        ?=
 PYTEST_ARGS ?=
 BENCH       ?= bench/env_throughput.py
 
-.PHONY: venv train test bench clean distclean
+.PHONY: venv train test bench lint clean distclean
 
 venv: $(STAMP)
 
@@ -41,6 +42,9 @@ test: venv
 bench: venv
 	@test -f "$(BENCH)" || { echo "no benchmark script at $(BENCH)"; exit 1; }
 	"$(PY)" "$(BENCH)" $(ARGS)
+
+lint: venv
+	"$(PY)" -m ruff check code_torchrl envs losses conf tests bench examples
 
 clean:
 	rm -rf build dist *.egg-info .pytest_cache .hypothesis

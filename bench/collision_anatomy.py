@@ -53,7 +53,8 @@ def anatomy(checkpoint: str, episodes: int, seed: int, lookback: int, which: str
     steps = [int(end["steps"][b]) for b in collided]
     with_obstacle = [b for b in collided if float(end["min_dist_u2o"][b]) < base.d_obs]
     between_uavs = [b for b in collided if float(end["min_dist_u2u"][b]) < base.d_v2v]
-    in_view = [b for b in collided if bool(seen[max(0, int(end["steps"][b]) - lookback): int(end["steps"][b]), b].any())]
+    in_view = [b for b in collided
+               if bool(seen[max(0, int(end["steps"][b]) - lookback): int(end["steps"][b]), b].any())]
     return {
         "episodes": episodes, "success": int(end["success"].sum()), "collisions": len(collided),
         "with_obstacle": len(with_obstacle), "between_uavs": len(between_uavs), "obstacle_in_view": len(in_view),
@@ -65,8 +66,10 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint")
     parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--seed", type=int, default=2_000_003, help="episode seed (default: training's validation seed)")
-    parser.add_argument("--lookback", type=int, default=4, help="steps before a collision searched for an obstacle in view")
+    parser.add_argument("--seed", type=int, default=2_000_003,
+                        help="episode seed (default: training's validation seed)")
+    parser.add_argument("--lookback", type=int, default=4,
+                        help="steps before a collision searched for an obstacle in view")
     parser.add_argument("--actor", choices=("best", "last"), default="last")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.lookback < 1:
@@ -77,7 +80,8 @@ def main(argv: list[str] | None = None) -> None:
     except FileNotFoundError as err:
         sys.exit(f"collision_anatomy: {err}")
     c = out["collisions"]
-    print(f"{args.checkpoint} ({args.actor} actor), {out['episodes']} episodes: {out['success']} successes, {c} collisions")
+    print(f"{args.checkpoint} ({args.actor} actor), {out['episodes']} episodes: "
+          f"{out['success']} successes, {c} collisions")
     if c:
         print(f"  with an obstacle: {out['with_obstacle']}, between UAVs: {out['between_uavs']}; "
               f"an obstacle in view during the {args.lookback} steps before: {out['obstacle_in_view']} of {c}")

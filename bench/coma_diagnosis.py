@@ -130,7 +130,8 @@ def profile_drift(checkpoint: str, episodes: int, seed: int, train_episodes: int
                 cfg.train.episodes = length
                 train(cfg)
                 cfg.train.resume = True  # the second half continues the first
-                profiles.append(torch.tensor(diagnosis(str(Path(folder) / "checkpoint.pt"), episodes, seed, 1)["q_profile"]))
+                profiles.append(
+                    torch.tensor(diagnosis(str(Path(folder) / "checkpoint.pt"), episodes, seed, 1)["q_profile"]))
         half, end = profiles
         out[own] = {"half": half.tolist(), "end": end.tolist(), "drift": float((end - half).abs().mean()),
                     "jagged": float((end[1:] - end[:-1]).abs().mean())}
@@ -141,7 +142,8 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint")
     parser.add_argument("--episodes", type=int, default=128)
-    parser.add_argument("--seed", type=int, default=2_000_003, help="episode seed (default: training's validation seed)")
+    parser.add_argument("--seed", type=int, default=2_000_003,
+                        help="episode seed (default: training's validation seed)")
     parser.add_argument("--lookback", type=int, default=4, help="steps before a collision that are reported")
     parser.add_argument("--profile-drift", type=int, default=0, metavar="EPISODES",
                         help="also train the critic under a uniform actor for EPISODES episodes (default 0: off)")

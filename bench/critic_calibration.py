@@ -129,7 +129,8 @@ def _avoidable(loss, rules, n_obstacles: int, rollout, q_flown_all: torch.Tensor
                 found += 1
                 q_safe.append(float(q[safe].max()))
         mean = lambda v: sum(v) / len(v) if v else float("nan")  # noqa: E731
-        table.append({"k": k, "count": states, "avoidable": found, "q_flown": mean(q_flown), "q_best_safe": mean(q_safe)})
+        table.append({"k": k, "count": states, "avoidable": found,
+                      "q_flown": mean(q_flown), "q_best_safe": mean(q_safe)})
     return table
 
 
@@ -137,7 +138,8 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint")
     parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--seed", type=int, default=2_000_003, help="episode seed (default: training's validation seed)")
+    parser.add_argument("--seed", type=int, default=2_000_003,
+                        help="episode seed (default: training's validation seed)")
     parser.add_argument("--lookback", type=int, default=4, help="steps before the end of an episode that are reported")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.lookback < 1:
@@ -162,7 +164,8 @@ def main(argv: list[str] | None = None) -> None:
         print("|---|---|---|---|---|")
         for row in report["avoidable"]:
             if row["count"]:
-                print(f"| {row['k']} | {row['count']} | {row['avoidable']} | {row['q_flown']:+.1f} | {row['q_best_safe']:+.1f} |")
+                print(f"| {row['k']} | {row['count']} | {row['avoidable']} | "
+                      f"{row['q_flown']:+.1f} | {row['q_best_safe']:+.1f} |")
 
 
 if __name__ == "__main__":

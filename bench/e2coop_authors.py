@@ -13,8 +13,9 @@ the step when every UAV has passed the intruder, and the turning of the planned 
 themselves, as the authors' UAVs fly them), minimum
 UAV–intruder and UAV–UAV distance (the env's swept distances), collision, heading sign
 reversals (sign changes between successive turns larger than ``--turn-eps`` rad, summed
-over the UAVs; also with turns over 1° and over 5° only) and planning time per avoiding UAV (policy-call wall time / UAVs that
-ran the PSO in it, over calls with any). Runs are grouped v = 0–4 and v = 5–10, as in
+over the UAVs; also with turns over 1° and over 5° only) and planning time per avoiding UAV
+(policy-call wall time / UAVs that ran the PSO in it, over calls with any). Runs are grouped
+v = 0–4 and v = 5–10, as in
 issue 15, next to the numbers of the authors' MATLAB code from that issue (GNU Octave
 7.3, 3 runs per speed; 1.2–1.4 s per avoiding UAV) and of one run per speed of their
 script under Octave (``bench/e2coop_octave_phases.py``; docs/results/e2coop.md).
@@ -64,13 +65,15 @@ def parse_variant(spec: str) -> tuple[str, dict]:
     """``name[:key=value,...]`` → (variant, planner kwargs); one clear error line on bad input."""
     name, _, rest = spec.partition(":")
     if name not in VARIANTS:
-        raise SystemExit(f"e2coop_authors: variant {name!r} is invalid; allowed: {' | '.join(VARIANTS)}[:key=value,...]")
+        raise SystemExit(f"e2coop_authors: variant {name!r} is invalid; "
+                         f"allowed: {' | '.join(VARIANTS)}[:key=value,...]")
     kwargs: dict = {}
     for item in filter(None, rest.split(",")):
         key, eq, value = item.partition("=")
         if not eq:
             raise SystemExit(f"e2coop_authors: option {item!r} of {spec!r} is invalid; allowed: key=value")
-        allowed = [k for k in inspect.signature(E2CoopPolicy).parameters if k not in ("variant", "particles", "iterations", "seed")]
+        allowed = [k for k in inspect.signature(E2CoopPolicy).parameters
+                   if k not in ("variant", "particles", "iterations", "seed")]
         if key not in allowed:
             raise SystemExit(f"e2coop_authors: option {key!r} of {spec!r} is invalid; allowed: {' | '.join(allowed)}")
         try:
@@ -142,16 +145,19 @@ def run(speed: float, seed: int, variant: str, kwargs: dict, args) -> dict:
         td = step_mdp(td)
     turns_t = torch.stack(turns)
     n_pass = steps_at_pass if steps_at_pass is not None else len(turns)
-    out_of_arena = not bool(metrics["success"][0]) and not bool(metrics["collision"][0]) and int(metrics["steps"][0]) < env.max_steps
+    out_of_arena = (not bool(metrics["success"][0]) and not bool(metrics["collision"][0])
+                    and int(metrics["steps"][0]) < env.max_steps)
     return {
-        "speed": speed, "seed": seed, "energy": float(metrics["energy"][0].sum()), "arc_energy": float(arc_energy.sum()),
+        "speed": speed, "seed": seed,
+        "energy": float(metrics["energy"][0].sum()), "arc_energy": float(arc_energy.sum()),
         "u2o": float(metrics["min_dist_u2o"][0]), "u2o_ends": ends_u2o, "u2u": float(metrics["min_dist_u2u"][0]),
         "collision": bool(metrics["collision"][0]), "success": bool(metrics["success"][0]),
         "left_arena": out_of_arena, "steps": int(metrics["steps"][0]),
         "reversals": sign_reversals(turns_t, args.turn_eps),
         "reversals_1deg": sign_reversals(turns_t, math.radians(1.0)),
         "reversals_5deg": sign_reversals(turns_t, math.radians(5.0)),
-        "energy_avoidance": float(energy_at_pass.sum()) if energy_at_pass is not None else float(metrics["energy"][0].sum()),
+        "energy_avoidance": (float(energy_at_pass.sum()) if energy_at_pass is not None
+                             else float(metrics["energy"][0].sum())),
         # the same split of the reversals: until every UAV has passed the intruder / on the way back
         "reversals_avoidance": sign_reversals(turns_t[:n_pass], args.turn_eps), "steps_avoidance": n_pass,
         "turns_deg": [[round(math.degrees(float(u)), 2) for u in row] for row in turns_t],
@@ -170,7 +176,8 @@ def summarise(rows: list[dict]) -> dict:
         "arc_energy_mean": statistics.fmean(r["arc_energy"] for r in rows),
         "arc_energy_std": statistics.pstdev([r["arc_energy"] for r in rows]),
         "u2o_mean": statistics.fmean(r["u2o"] for r in rows), "u2o_min": min(r["u2o"] for r in rows),
-        "u2o_ends_mean": statistics.fmean(r["u2o_ends"] for r in rows), "u2o_ends_min": min(r["u2o_ends"] for r in rows),
+        "u2o_ends_mean": statistics.fmean(r["u2o_ends"] for r in rows),
+        "u2o_ends_min": min(r["u2o_ends"] for r in rows),
         "u2u_mean": statistics.fmean(r["u2u"] for r in rows), "u2u_min": min(r["u2u"] for r in rows),
         "collisions": sum(r["collision"] for r in rows), "left_arena": sum(r["left_arena"] for r in rows),
         "success": sum(r["success"] for r in rows), "reversals_min": min(rev), "reversals_max": max(rev),
@@ -186,15 +193,19 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def table(results: dict[str, dict[str, dict]]) -> str:
-    lines = ["| v | planner | energy (rad, 3 UAVs) | until all passed the intruder / return | of the planned arcs (rad) | min UAV–intruder (m) | at step ends (m) | min UAV–UAV (m) | collisions | left the arena "
-             "| heading sign reversals per run (turns > 1°; > 5°) | runs with more than 6 | of them until all passed (mean, max) | planning per avoiding UAV (ms, p50 / mean) |",
+    lines = ["| v | planner | energy (rad, 3 UAVs) | until all passed the intruder / return "
+             "| of the planned arcs (rad) | min UAV–intruder (m) | at step ends (m) | min UAV–UAV (m) "
+             "| collisions | left the arena "
+             "| heading sign reversals per run (turns > 1°; > 5°) | runs with more than 6 "
+             "| of them until all passed (mean, max) | planning per avoiding UAV (ms, p50 / mean) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for group in GROUPS:
         ref = AUTHORS_REFERENCE[group]
         lines.append(f"| {group} | *authors' code (issue 15)* | {ref['energy']} | | | | {ref['u2o']} | {ref['u2u']} | "
                      f"{ref['collisions']} | | {ref['reversals']} | | | {ref['planning_ms']} |")
         octave = AUTHORS_OCTAVE[group]
-        lines.append(f"| {group} | *authors' code, Octave, 1 run per speed* | {octave['energy']} | {octave['phases']} | | "
+        lines.append(f"| {group} | *authors' code, Octave, 1 run per speed* | "
+                     f"{octave['energy']} | {octave['phases']} | | "
                      f"{octave['u2o']} | {octave['u2o_ends']} | | | | {octave['reversals']} | {octave['over_6']} | "
                      f"{octave['reversals_phases']} | |")
         for label, groups in results.items():
@@ -205,11 +216,13 @@ def table(results: dict[str, dict[str, dict]]) -> str:
             lines.append(
                 f"| {group} | {label} | {s['energy_mean']:.1f} ± {s['energy_std']:.1f} | "
                 f"{s['energy_avoidance_mean']:.1f} / {s['energy_return_mean']:.1f} | "
-                f"{s['arc_energy_mean']:.1f} ± {s['arc_energy_std']:.1f} | {s['u2o_mean']:.1f} (min {s['u2o_min']:.2f}) | "
+                f"{s['arc_energy_mean']:.1f} ± {s['arc_energy_std']:.1f} | "
+                f"{s['u2o_mean']:.1f} (min {s['u2o_min']:.2f}) | "
                 f"{s['u2o_ends_mean']:.1f} (min {s['u2o_ends_min']:.2f}) | "
                 f"{s['u2u_mean']:.1f} (min {s['u2u_min']:.2f}) | {s['collisions']} / {s['runs']} | {s['left_arena']} | "
                 f"{s['reversals_min']}–{s['reversals_max']} (mean {s['reversals_mean']:.1f}; "
-                f"{s['reversals_1deg_min']}–{s['reversals_1deg_max']}; {s['reversals_5deg_min']}–{s['reversals_5deg_max']}) | "
+                f"{s['reversals_1deg_min']}–{s['reversals_1deg_max']}; "
+                f"{s['reversals_5deg_min']}–{s['reversals_5deg_max']}) | "
                 f"{s['reversals_over_6']} / {s['runs']} | "
                 f"{s['reversals_avoidance_mean']:.1f}, {s['reversals_avoidance_max']} | {plan} |")
     return "\n".join(lines) + "\n"
@@ -228,7 +241,8 @@ def main(argv: list[str] | None = None) -> dict:
                          "5 m otherwise, none within 5 m of its slot); env: every UAV flies the env's one speed")
     ap.add_argument("--centre-step", type=float, default=-1.0,
                     help="the virtual centre's move per step after the first, in the episode and the planner's field "
-                         "(the authors' script: 5 m); -1 (default): 5 m with --uav-steps authors, the UAV step with env")
+                         "(the authors' script: 5 m); -1 (default): 5 m with --uav-steps authors, "
+                         "the UAV step with env")
     ap.add_argument("--no-formation", dest="formation", action="store_false",
                     help="the task's episode rule instead of the authors' formation restoration")
     ap.add_argument("--max-steps", type=int, default=80)
@@ -237,12 +251,15 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--json", type=Path, default=None, help="write every run and the summaries here")
     args = ap.parse_args(argv)
     if args.centre_step < 0 and args.centre_step != -1:
-        raise SystemExit(f"e2coop_authors: centre_step={args.centre_step} is invalid; allowed: -1 (the UAV step) or a number >= 0")
+        raise SystemExit(f"e2coop_authors: centre_step={args.centre_step} is invalid; "
+                         "allowed: -1 (the UAV step) or a number >= 0")
     if args.seeds < 1 or args.particles < 2 or args.iterations < 0 or args.threads < 1 or args.max_steps < 1:
         raise SystemExit(f"e2coop_authors: seeds={args.seeds} (>= 1), particles={args.particles} (>= 2), "
-                         f"iterations={args.iterations} (>= 0), threads={args.threads} (>= 1), max_steps={args.max_steps} (>= 1)")
+                         f"iterations={args.iterations} (>= 0), threads={args.threads} (>= 1), "
+                         f"max_steps={args.max_steps} (>= 1)")
     if args.uav_steps == "authors" and not args.formation:
-        raise SystemExit("e2coop_authors: --uav-steps authors needs the formation rule; allowed with --no-formation: --uav-steps env")
+        raise SystemExit("e2coop_authors: --uav-steps authors needs the formation rule; "
+                         "allowed with --no-formation: --uav-steps env")
     bad = [v for v in args.speeds if v < 0]
     if bad:
         raise SystemExit(f"e2coop_authors: speeds {bad} are invalid; allowed: numbers >= 0 (metres per step)")
@@ -259,7 +276,8 @@ def main(argv: list[str] | None = None) -> dict:
     md = table(results)
     machine = (f"{cpu_model()}, {os.cpu_count()} logical CPUs (load average {os.getloadavg()[0]:.1f} at the end), "
                f"no GPU used, torch {torch.__version__}, {args.threads} thread(s)")
-    print(md + f"\nMachine: {machine}. Command: python bench/e2coop_authors.py {' '.join(argv if argv is not None else sys.argv[1:])}")
+    print(md + f"\nMachine: {machine}. "
+          f"Command: python bench/e2coop_authors.py {' '.join(argv if argv is not None else sys.argv[1:])}")
     payload = {"machine": machine, "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
                "summary": results, "runs": all_rows, "authors_reference": AUTHORS_REFERENCE,
                "authors_octave": AUTHORS_OCTAVE}

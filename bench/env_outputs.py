@@ -101,8 +101,9 @@ def compare(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> list[str]
         x, y = a[k], b[k]
         if x.dtype != y.dtype or x.shape != y.shape:
             bad.append(f"{k}: {x.dtype}{list(x.shape)} vs {y.dtype}{list(y.shape)}")
-        elif not torch.equal(x, y) and not (x.is_floating_point() and torch.equal(x.nan_to_num(1e30), y.nan_to_num(1e30))
-                                             and torch.equal(x.isnan(), y.isnan())):
+        elif not torch.equal(x, y) and not (x.is_floating_point()
+                                            and torch.equal(x.nan_to_num(1e30), y.nan_to_num(1e30))
+                                            and torch.equal(x.isnan(), y.isnan())):
             bad.append(f"{k}: values differ (max |diff| {(x.double() - y.double()).abs().max().item():.3g})")
     return bad
 

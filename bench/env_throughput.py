@@ -212,7 +212,8 @@ def main() -> None:
     body = (
         f"{header}\n\n{table}\n\n"
         f"Scenario 3U2O, zero actions; backend `torch` is the tensor kernel (the default), `native` the "
-        f"compiled one (`SwarmAvoidanceEnv(backend=\"native\")`). env-steps = B × steps. `env.step` is timed alone in a loop of "
+        f"compiled one (`SwarmAvoidanceEnv(backend=\"native\")`). env-steps = B × steps. "
+        f"`env.step` is timed alone in a loop of "
         f"`env.step` + `env.step_mdp` (no reset: finished episodes keep flying, which costs the same). "
         f"`rollout` = `env.rollout(T, policy, auto_reset=True, break_when_any_done=False)`, i.e. auto-reset "
         f"on (finished environments are reset inside the rollout) and the steps stacked into a `[B, T]` "

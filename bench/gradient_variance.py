@@ -24,8 +24,9 @@ built with the helpers CoDeLoss builds its own with (``code_torchrl.losses.ops``
 
 Reported per baseline: the advantage ``Q - b`` (its mean is the level the baseline misses by),
 the trace of the covariance of ``g`` over the samples, its ratio to no baseline, the norm of
-the mean gradient and its cosine to the no-baseline one, each with a 95 % bootstrap CI that resamples whole episodes (the samples of one episode are not
-independent); and a bias check, ``|mean g - mean g_none|^2`` over its cluster-robust variance
+the mean gradient and its cosine to the no-baseline one, each with a 95 % bootstrap CI that
+resamples whole episodes (the samples of one episode are not independent); and a bias check,
+``|mean g - mean g_none|^2`` over its cluster-robust variance
 (about 1 when the baseline leaves the expectation alone, far above 1 when it does not). The
 noise level of the cosines is the cosine between the no-baseline mean gradients of two halves
 of the episodes.
@@ -54,8 +55,6 @@ from torch import nn
 from torch.func import functional_call, grad, vmap
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling bench, also when loaded by path
-from critic_calibration import CENTRAL_CRITIC_ALGOS, fly, require_central_critic  # noqa: E402
-
 from code_torchrl.buffer import load_replay_buffer  # noqa: E402
 from code_torchrl.checkpoint import load_checkpoint  # noqa: E402
 from code_torchrl.losses.ops import coalition_counterfactuals, default_action_variants, uniform_action_sampler  # noqa: E402
@@ -63,6 +62,7 @@ from code_torchrl.models import CategoricalGRUActor  # noqa: E402
 from code_torchrl.report import has_rliable  # noqa: E402
 from code_torchrl.runfolder import LEGACY_BUFFER  # noqa: E402
 from code_torchrl.trained_actor import load_learner  # noqa: E402
+from critic_calibration import CENTRAL_CRITIC_ALGOS, fly, require_central_critic  # noqa: E402
 
 CHUNK = 256  # samples per critic call and per vmapped gradient chunk (bounds the memory)
 
@@ -315,7 +315,8 @@ def draw_samples(loss, td: TensorDictBase, count: int, sigma: float, source: str
     obs = batch.observation[episode, :horizon, agent]  # [N, T, *obs_shape]: each sample's UAV up to its step
     flown = loc + sigma * torch.randn_like(loc)
     return {
-        "obs": obs.unsqueeze(2), "step": t, "agent": agent, "episode": episode, "rows": rows, "loc": loc, "flown": flown,
+        "obs": obs.unsqueeze(2), "step": t, "agent": agent, "episode": episode, "rows": rows,
+        "loc": loc, "flown": flown,
         "state": None if batch.state is None else batch.state[episode, t],
         "joint_obs": batch.joint_observation()[episode, t], "action": batch.action[episode, t],
     }
@@ -387,11 +388,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--ks", type=int, nargs="+", default=[1, 10, 50], help="uniform samples K of CoDe's baseline")
     parser.add_argument("--seed", type=int, default=0, help="seed of the samples, the actions and the bootstrap")
     parser.add_argument("--episodes", type=int, default=100, help="episodes flown when the run kept no replay buffer")
-    parser.add_argument("--episode-seed", type=int, default=2_000_003, help="their seed (default: training's validation seed)")
+    parser.add_argument("--episode-seed", type=int, default=2_000_003,
+                        help="their seed (default: training's validation seed)")
     parser.add_argument("--rollout", action="store_true", help="fly the episodes even when the run kept its buffer")
-    parser.add_argument("--reference", type=int, default=1000, help="draws M of E_mu[Q] and the optimal baseline (0: leave out)")
+    parser.add_argument("--reference", type=int, default=1000,
+                        help="draws M of E_mu[Q] and the optimal baseline (0: leave out)")
     parser.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples")
-    parser.add_argument("--sigma", type=float, default=None, help="policy standard deviation (default: algo.sigma, else 0.2)")
+    parser.add_argument("--sigma", type=float, default=None,
+                        help="policy standard deviation (default: algo.sigma, else 0.2)")
     parser.add_argument("--json", default=None, help="also write the report here")
     args = parser.parse_args(argv)
     bad = [f"{k}={v}" for k, v in (("--samples", args.samples), ("--episodes", args.episodes),

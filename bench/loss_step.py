@@ -69,7 +69,8 @@ def make_loss(algo, n, V, S, a):
         return app_loss(algo, n, V, S, a)
     D = V * 8
     if algo == "coma":
-        return ComaLoss(CategoricalGRUActor((V, 4, 2), n, a.bins), ComaCritic(n, D, S, a.bins), n_agents=n, n_bins=a.bins)
+        return ComaLoss(CategoricalGRUActor((V, 4, 2), n, a.bins), ComaCritic(n, D, S, a.bins),
+                        n_agents=n, n_bins=a.bins)
     actor = GRUActor((V, 4, 2), n)
     if algo in ("code", "naive_default"):
         baseline = "default_action" if algo == "naive_default" else a.baseline
@@ -155,7 +156,8 @@ def code_grid(a, batch, dev) -> None:
             a.samples = k
             code = time_update(make_loss("code", n, V, S, a), td, a.repeats, dev)
             rows = n * max(n - 1, 1) * k
-            print(f"| {n} | {k} | {rows} | {plain:.1f} | {code:.1f} | {code / plain:.2f} | {(code - plain) / rows * 100:.1f} |")
+            print(f"| {n} | {k} | {rows} | {plain:.1f} | {code:.1f} | {code / plain:.2f} | "
+                  f"{(code - plain) / rows * 100:.1f} |")
 
 
 def main():

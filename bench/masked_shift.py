@@ -38,7 +38,8 @@ ALGOS = ("code", "naive_default", "maddpg")  # the learners whose critic takes m
 
 def _buffer_steps(path: Path, loss: MADDPGLoss, cfg) -> TensorDictBase | None:
     """The valid transitions ``[M]`` of the replay buffer saved at ``path`` (``None`` if empty)."""
-    buffer = load_replay_buffer(load_checkpoint(path)["buffer"], cfg.env.max_steps, loss.in_keys, cfg.algo.buffer_episodes)
+    buffer = load_replay_buffer(load_checkpoint(path)["buffer"], cfg.env.max_steps, loss.in_keys,
+                                cfg.algo.buffer_episodes)
     if not len(buffer):
         return None
     rows = buffer.episodes()
@@ -65,7 +66,8 @@ def measure(checkpoint: str, steps: int, seed: int, num_samples: int | None = No
     run kept its replay buffer (to compare a run that kept one with one that did not)."""
     learner, cfg, state = load_learner(checkpoint)
     if cfg.algo.name not in ALGOS:
-        raise ValueError(f"algo {cfg.algo.name!r} has no mask-aware central critic Q(s, o, a); allowed: {' | '.join(ALGOS)}")
+        raise ValueError(f"algo {cfg.algo.name!r} has no mask-aware central critic Q(s, o, a); "
+                         f"allowed: {' | '.join(ALGOS)}")
     num_samples = num_samples or int(getattr(cfg.algo, "num_samples", 10))
     loss = learner.loss
     name = state.get("buffer_file")
@@ -88,8 +90,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=2000, help="transitions evaluated")
     parser.add_argument("--seed", type=int, default=0, help="which transitions, the rollout and the baseline's draws")
     parser.add_argument("--samples", type=int, default=None,
-                        help="uniform actions per coalition of the counterfactual baseline (default: the run's algo.num_samples, else 10)")
-    parser.add_argument("--rollout", action="store_true", help="the exploring policy's transitions even when the run kept its buffer")
+                        help="uniform actions per coalition of the counterfactual baseline "
+                             "(default: the run's algo.num_samples, else 10)")
+    parser.add_argument("--rollout", action="store_true",
+                        help="the exploring policy's transitions even when the run kept its buffer")
     args = parser.parse_args(argv)
     if args.steps < 1 or (args.samples is not None and args.samples < 1):
         sys.exit(f"masked_shift: --steps={args.steps} and --samples={args.samples} must be >= 1")

@@ -212,12 +212,14 @@ def main(argv=None) -> None:
         "call / avoiding UAVs in it": stats_ms(t_e2),
         "E2Coop (ours), steps without avoidance, per UAV": stats_ms(t_idle) if t_idle.size else None,
     }
-    ratio = rows[next(k for k in rows if k.startswith("E2Coop (ours, "))]["p50"] / rows["CoDe actor, ONNX Runtime (1 thread)"]["p50"]
+    ratio = (rows[next(k for k in rows if k.startswith("E2Coop (ours, "))]["p50"]
+             / rows["CoDe actor, ONNX Runtime (1 thread)"]["p50"])
     lines = [
         HEADING, "",
         "Per-UAV decision time on one thread, 3U2O. Command:", "",
         "```bash",
-        ".venv/bin/python bench/reaction_time.py " + " ".join(a for a in (argv if argv is not None else sys.argv[1:]) if a),
+        ".venv/bin/python bench/reaction_time.py "
+        + " ".join(a for a in (argv if argv is not None else sys.argv[1:]) if a),
         "```", "",
         f"Machine: {cpu_model()}, {os.cpu_count()} logical CPUs shared with other jobs "
         f"(load average {os.getloadavg()[0]:.1f} at the end of the run), torch {torch.__version__}, "
@@ -237,8 +239,10 @@ def main(argv=None) -> None:
         "| *paper, Table 2: E2Coop* | — | 480 (0.48 ± 0.05 s) | — | — |",
         "",
         f"E2Coop / exported actor (ONNX Runtime), p50: **{ratio:,.0f}×** (paper: 480 / 7 ≈ 69×). "
-        f"Target: exported actor p50 ≤ 0.05 ms — {'met' if rows['CoDe actor, ONNX Runtime (1 thread)']['p50'] <= 0.05 else 'NOT met'} "
-        f"(with the shield: {rows[next(k for k in rows if k.startswith('CoDe actor + one-step shield'))]['p50']:.3f} ms); "
+        f"Target: exported actor p50 ≤ 0.05 ms — "
+        f"{'met' if rows['CoDe actor, ONNX Runtime (1 thread)']['p50'] <= 0.05 else 'NOT met'} "
+        f"(with the shield: "
+        f"{rows[next(k for k in rows if k.startswith('CoDe actor + one-step shield'))]['p50']:.3f} ms); "
         f"≥ 1000× faster than our E2Coop — {'met' if ratio >= 1000 else 'NOT met'}.",
         "The paper's figures come from other hardware and implementations (and its E2Coop is MATLAB); they are "
         "shown for scale only.", "",

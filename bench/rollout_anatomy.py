@@ -107,7 +107,8 @@ def main() -> None:
         run()
     total = time.thread_time() - t0
     n = args.rollouts * args.steps
-    print(f"{'EnvBase.rollout' if args.generic else 'env.rollout'} backend={args.backend} B={B}: {total / n * 1e6:,.0f} µs of CPU time per step "
+    print(f"{'EnvBase.rollout' if args.generic else 'env.rollout'} backend={args.backend} B={B}: "
+          f"{total / n * 1e6:,.0f} µs of CPU time per step "
           f"({B * n / total / 1e6:.2f} M env-steps/s), of which:")
     print("| part | µs per step | share |")
     print("|---|---:|---:|")

@@ -1,4 +1,4 @@
-"""How hard the scenarios are for policies that do not learn: straight flight and pure exploration.
+r"""How hard the scenarios are for policies that do not learn: straight flight and pure exploration.
 
 ``--policy straight``: every UAV follows its pre-planned path
 (``env.path_following_action()``), nobody avoids anything — how often the scenario
@@ -22,7 +22,8 @@ name of a preset in ``conf/env/`` (``2u1o`` … ``16u8o``: the values
     python bench/scenario_difficulty.py --policy explore --scenarios 8u4o --env formation_spacing=40
     python bench/scenario_difficulty.py --policy explore --shield --scenarios 2u1o 3u2o 5u3o 8u4o 16u8o --episodes 512
     python bench/scenario_difficulty.py --policy explore --shield --scenarios 3u2o --env reward=min --env r_energy=2
-    python bench/scenario_difficulty.py --policy explore --scenarios 5u3o 8u4o --agent-fraction 0.25 --noise-correlation 0.8
+    python bench/scenario_difficulty.py --policy explore --scenarios 5u3o 8u4o \
+        --agent-fraction 0.25 --noise-correlation 0.8
 """
 from __future__ import annotations
 
@@ -38,16 +39,17 @@ from hydra import compose, initialize_config_module
 
 import code_torchrl.conf
 from code_torchrl.config import natural_key, register_configs
+from code_torchrl.environment import env_kwargs
 from code_torchrl.envs import SwarmAvoidanceEnv
 from code_torchrl.models import EpsilonMixExploration, OneStepShield
-from code_torchrl.environment import env_kwargs
 
 PRESETS = Path(code_torchrl.conf.__file__).parent / "env"
 POLICIES = ("straight", "explore")
 
 
 def scenario_kwargs(name: str) -> dict[str, Any]:
-    """Environment arguments of ``NxM`` (class defaults) or of the preset ``env=NAME``, composed as ``code-train`` does."""
+    """Environment arguments of ``NxM`` (class defaults) or of the preset ``env=NAME``, composed as
+    ``code-train`` does."""
     if (PRESETS / f"{name.lower()}.yaml").is_file():
         register_configs()
         with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
@@ -56,7 +58,8 @@ def scenario_kwargs(name: str) -> dict[str, Any]:
         n, m = (int(x) for x in name.lower().split("x"))
     except ValueError:
         known = ", ".join(sorted((p.stem for p in PRESETS.glob("*.yaml")), key=natural_key))
-        raise SystemExit(f"scenario_difficulty: scenario {name!r} is invalid; allowed: NxM (e.g. 3x2) or a preset ({known})")
+        raise SystemExit(f"scenario_difficulty: scenario {name!r} is invalid; "
+                         f"allowed: NxM (e.g. 3x2) or a preset ({known})")
     return {"n_uavs": n, "n_obstacles": m}
 
 
@@ -126,14 +129,17 @@ def main() -> None:
     parser.add_argument("--scenarios", nargs="+", default=["1x1", "2x1", "3x2", "5x3"],
                         help="NxM (UAVs x obstacles, class defaults) or preset names (default: 1x1 2x1 3x2 5x3)")
     parser.add_argument("--policy", choices=POLICIES, default="straight")
-    parser.add_argument("--noise-std", type=float, default=0.5, help="explore: the exploration noise (exploration.noise_std)")
+    parser.add_argument("--noise-std", type=float, default=0.5,
+                        help="explore: the exploration noise (exploration.noise_std)")
     parser.add_argument("--agent-fraction", type=float, default=1.0,
                         help="explore: the share of UAVs that explore, drawn per episode (exploration.agent_fraction)")
     parser.add_argument("--noise-correlation", type=float, default=0.0,
-                        help="explore: AR(1) coefficient of each UAV's noise over the steps (exploration.noise_correlation)")
+                        help="explore: AR(1) coefficient of each UAV's noise over the steps "
+                             "(exploration.noise_correlation)")
     parser.add_argument("--env", type=env_override, action="append", default=[], metavar="KEY=VALUE",
                         help="an environment argument for every scenario, e.g. formation_spacing=40")
-    parser.add_argument("--shield", action="store_true", help="the actions pass the one-step shield (train.shield=true)")
+    parser.add_argument("--shield", action="store_true",
+                        help="the actions pass the one-step shield (train.shield=true)")
     parser.add_argument("--shield-buffer", type=float, default=1.0, help="with --shield: metres kept beyond the "
                         "safety distances (train.shield_buffer)")
     parser.add_argument("--episodes", type=int, default=4096)
@@ -161,7 +167,8 @@ def main() -> None:
     if args.shield:
         extra += f", through the one-step shield (buffer {args.shield_buffer} m)"
     print(f"{what}, {args.episodes} episodes per scenario, seed {args.seed}{extra}\n")
-    print("| scenario | collide | reach all targets | left the arena (terminated) | truncated | mean steps | mean min dist UAV–obstacle (m) | mean min dist UAV–UAV (m) | episode reward | reward per step |")
+    print("| scenario | collide | reach all targets | left the arena (terminated) | truncated | mean steps "
+          "| mean min dist UAV–obstacle (m) | mean min dist UAV–UAV (m) | episode reward | reward per step |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     t0 = time.perf_counter()
     for kwargs in scenarios:
@@ -173,8 +180,9 @@ def main() -> None:
             raise SystemExit(f"scenario_difficulty: {err}")
         fmt = lambda v: "–" if v != v else f"{v:.1f}"  # noqa: E731
         label = f"{kwargs['n_uavs']}U{kwargs['n_obstacles']}O"
-        print(f"| {label} | {r['collision']:.1%} | {r['success']:.1%} | {r['left']:.1%} | {r['truncated']:.1%} | {r['steps']:.1f} | "
-              f"{fmt(r['min_dist_u2o'])} | {fmt(r['min_dist_u2u'])} | {r['episode_reward']:.2f} | {r['reward_per_step']:.2f} |")
+        print(f"| {label} | {r['collision']:.1%} | {r['success']:.1%} | {r['left']:.1%} | {r['truncated']:.1%} | "
+              f"{r['steps']:.1f} | {fmt(r['min_dist_u2o'])} | {fmt(r['min_dist_u2u'])} | "
+              f"{r['episode_reward']:.2f} | {r['reward_per_step']:.2f} |")
     print(f"\n({time.perf_counter() - t0:.1f} s)")
 
 

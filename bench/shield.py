@@ -76,7 +76,8 @@ def _cell(values: list[float]) -> str:
 
 
 def table(results: dict[tuple[str, str], list[dict[str, float]]]) -> str:
-    lines = ["| actor | shield | runs | success | collisions | energy (rad) | steps | shield changed | success per run |",
+    lines = ["| actor | shield | runs | success | collisions | energy (rad) | steps | shield changed "
+             "| success per run |",
              "|---|---|---|---|---|---|---|---|---|"]
     for (which, setting), rows in results.items():
         cells = [_cell([r[k] for r in rows]) if k in rows[0] else "–" for k in COLUMNS]

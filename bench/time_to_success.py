@@ -95,7 +95,8 @@ def figure(rows: list[dict], level: str, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for upe in sorted({r["updates_per_episode"] for r in rows}):
         envs = sorted({r["num_envs"] for r in rows if r["updates_per_episode"] == upe})
-        seeds = {e: [r["time_s"] for r in rows if r["updates_per_episode"] == upe and r["num_envs"] == e and r["reached"]]
+        seeds = {e: [r["time_s"] for r in rows
+                     if r["updates_per_episode"] == upe and r["num_envs"] == e and r["reached"]]
                  for e in envs}
         means = [statistics.fmean(seeds[e]) if seeds[e] else float("nan") for e in envs]
         (line,) = ax.plot(envs, means, marker="o", label=f"{upe:g} updates / episode")

@@ -7,7 +7,8 @@ replaces the shared tuning's only when its score is higher by more than ``--marg
 the best such point wins (the rule written in ``conf/experiment/tuning_search.yaml`` before the
 runs). Prints one row per algorithm: every point's score and the chosen point.
 
-    python bench/tuning_choice.py runs/tuning_search [--json docs/figures/tuning_search.json] [--write-tuning conf] [--per-seed]
+    python bench/tuning_choice.py runs/tuning_search [--json docs/figures/tuning_search.json]
+        [--write-tuning conf] [--per-seed]
 
 ``--write-tuning CONF`` writes the choice as a tuning: ``CONF/tuning/searched.yaml`` and, for each
 algorithm whose choice is not the shared point, ``CONF/tuning_keys/searched_<algo>.yaml`` with its
@@ -74,7 +75,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--last", type=int, default=3, help="validations averaged per run (default 3)")
     parser.add_argument("--margin", type=float, default=0.05, help="how much a point must beat the shared one by")
     parser.add_argument("--json", type=Path, help="every score and the choices")
-    parser.add_argument("--write-tuning", type=Path, metavar="CONF", help="write the choice as tuning=searched under CONF")
+    parser.add_argument("--write-tuning", type=Path, metavar="CONF",
+                        help="write the choice as tuning=searched under CONF")
     parser.add_argument("--per-seed", action="store_true",
                         help="also print every point's per-seed scores and their standard deviation")
     args = parser.parse_args(argv)
@@ -126,7 +128,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.write_tuning:
         missing = sorted(a for a, c in choices.items() if c is None)
         if missing:
-            parser.error(f"--write-tuning needs a choice for every algorithm; {', '.join(missing)} has no run at the shared point")
+            parser.error(f"--write-tuning needs a choice for every algorithm; "
+                         f"{', '.join(missing)} has no run at the shared point")
         for path in write_tuning(args.write_tuning, {names[a]: c for a, c in choices.items()}, args.sweep):
             print(f"wrote {path}")
 

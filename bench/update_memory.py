@@ -28,7 +28,8 @@ from hydra import compose, initialize_config_module
 from code_torchrl.runtime import peak_memory_mb, retain_freed_memory
 from code_torchrl.train import Trainer
 
-env, retain, episodes, updates, run_dir = sys.argv[1], sys.argv[2] == "1", int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+env, retain, episodes, updates, run_dir = (sys.argv[1], sys.argv[2] == "1", int(sys.argv[3]), int(sys.argv[4]),
+                                           sys.argv[5])
 applied = retain_freed_memory() if retain else False
 with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
     cfg = compose("config", overrides=[
@@ -79,8 +80,9 @@ def main() -> None:
     if args.episodes < 32 or args.updates < 1:
         sys.exit(f"update_memory: --episodes {args.episodes} / --updates {args.updates} are invalid; "
                  "allowed: --episodes >= 32 (one replayed batch), --updates >= 1")
-    print("| scenario | malloc | s per update (wall / CPU) | page faults per update | CPU s: update with the baseline / "
-          "the others | page faults: with the baseline / the others | peak memory (MB) | valid steps in the batch |")
+    print("| scenario | malloc | s per update (wall / CPU) | page faults per update "
+          "| CPU s: update with the baseline / the others | page faults: with the baseline / the others "
+          "| peak memory (MB) | valid steps in the batch |")
     print("|---|---|---|---|---|---|---|---|")
     for env in args.scenarios:
         for retain in (False, True):
@@ -89,7 +91,8 @@ def main() -> None:
             if retain and not r["applied"]:
                 label += " (not applied: no glibc)"
             split = " / ".join("–" if r[k] is None else f"{r[k]:.2f}" for k in ("cpu_baseline_s", "cpu_other_s"))
-            split_faults = " / ".join("–" if r[k] is None else f"{r[k]:,.0f}" for k in ("faults_baseline", "faults_other"))
+            split_faults = " / ".join("–" if r[k] is None else f"{r[k]:,.0f}"
+                                      for k in ("faults_baseline", "faults_other"))
             print(f"| {env.upper()} | {label} | {r['wall_s']:.2f} / {r['cpu_s']:.2f} | {r['faults']:,.0f} | {split} | "
                   f"{split_faults} | {r['peak_mb']:,.0f} | {r['valid_steps']} |", flush=True)
 

@@ -91,7 +91,8 @@ print(json.dumps({**result, "batch_episodes": int(cfg.algo.batch_episodes), "max
 
 def measure(critic: str, episodes: int, updates: int, ops: int, overrides: list[str]) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        out = subprocess.run([sys.executable, "-c", CHILD, critic, str(episodes), str(updates), str(ops), tmp, *overrides],
+        out = subprocess.run([sys.executable, "-c", CHILD, critic, str(episodes), str(updates), str(ops), tmp,
+                              *overrides],
                              capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, check=False)
     if out.returncode != 0:
         tail = (out.stderr.strip().splitlines() or ["no output"])[-1]

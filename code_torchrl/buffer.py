@@ -79,7 +79,8 @@ class EpisodeReplayBuffer:
         Plain nested dicts of tensors, so the file loads with ``weights_only=True``.
         """
         filled = len(self.buffer)
-        rows = self.buffer.storage[:filled].clone().to_dict() if filled else {}  # clone: a view would save the whole storage
+        # clone: a view would save the whole storage
+        rows = self.buffer.storage[:filled].clone().to_dict() if filled else {}
         return {"format": 2, "rows": rows, "filled": filled, "writer": self.buffer._writer.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
@@ -196,7 +197,8 @@ class StepReplayBuffer:
     def state_dict(self) -> dict:
         """The held episodes' steps (not the whole storage), the episode table and the cursor."""
         slots = self._slots()
-        rows = self.storage.get(_step_index(self.starts[slots], self.lengths[slots])).clone().to_dict() if self.count else {}
+        rows = (self.storage.get(_step_index(self.starts[slots], self.lengths[slots])).clone().to_dict()
+                if self.count else {})
         return {"format": "steps-1", "rows": rows, "starts": self.starts[slots].clone(),
                 "lengths": self.lengths[slots].clone(), "cursor": self.cursor, "capacity": self.capacity}
 

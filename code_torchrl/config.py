@@ -11,8 +11,8 @@ from __future__ import annotations
 import hashlib
 import json
 import re
-from importlib import resources
 from dataclasses import dataclass, field, fields
+from importlib import resources
 from typing import Any, Mapping
 
 import torch
@@ -192,8 +192,8 @@ def saved_config(saved: dict[str, Any]) -> Any:
 # may be continued or skipped under another value of these, and they stay out of the
 # configuration hash that names multirun folders.
 BUDGET_KEYS = (
-    "train.episodes", "train.time_budget_s", "train.stop_at_success", "train.resume", "train.overwrite", "train.progress",
-    "train.keep_buffer", "train.checkpoint_every", "train.retain_freed_memory", "run_dir",
+    "train.episodes", "train.time_budget_s", "train.stop_at_success", "train.resume", "train.overwrite",
+    "train.progress", "train.keep_buffer", "train.checkpoint_every", "train.retain_freed_memory", "run_dir",
 )
 
 
@@ -314,7 +314,8 @@ def check_device(device: str, key: str = "device") -> None:
         index = device.partition(":")[2]
         _check(index == "" or index.isdigit(), key, device, "cpu | cuda | cuda:N")
         count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        _check(count > 0, key, device, "cpu (torch.cuda.is_available() is False: this torch build or machine has no GPU)")
+        _check(count > 0, key, device,
+               "cpu (torch.cuda.is_available() is False: this torch build or machine has no GPU)")
         _check(index == "" or int(index) < count, key, device, f"cpu | cuda | cuda:0 ... cuda:{count - 1}")
 
 
@@ -352,7 +353,8 @@ def validate(cfg: Any) -> None:
             neutral = ExplorationConfig.__dataclass_fields__[key].default
             _check(cfg.exploration[key] == neutral, f"exploration.{key}", cfg.exploration[key],
                    f"{neutral} with algo={cfg.algo.name} (it explores by its own policy, not by exploration noise)")
-    _check(cfg.train.collector_workers >= 0 and (cfg.train.collector_workers == 0 or cfg.train.num_envs % cfg.train.collector_workers == 0),
+    _check(cfg.train.collector_workers >= 0
+           and (cfg.train.collector_workers == 0 or cfg.train.num_envs % cfg.train.collector_workers == 0),
            "train.collector_workers", cfg.train.collector_workers, ">= 0 and dividing train.num_envs")
     _check(cfg.train.shield_buffer >= 0.0, "train.shield_buffer", cfg.train.shield_buffer, "a float >= 0 (metres)")
     _check(cfg.train.shield_other_turns >= 1, "train.shield_other_turns", cfg.train.shield_other_turns, "an int >= 1")
@@ -365,4 +367,5 @@ def validate(cfg: Any) -> None:
     _check(cfg.train.time_budget_s >= 0, "train.time_budget_s", cfg.train.time_budget_s, ">= 0 (0 = no limit)")
     _check(0.0 <= cfg.train.stop_at_success <= 1.0, "train.stop_at_success", cfg.train.stop_at_success,
            "a success rate in [0, 1] (0 = never stop early)")
-    _check(not (cfg.train.resume and cfg.train.overwrite), "train.resume/overwrite", (True, True), "at most one of them true")
+    _check(not (cfg.train.resume and cfg.train.overwrite), "train.resume/overwrite", (True, True),
+           "at most one of them true")

@@ -56,8 +56,10 @@ SHIELD_PREFIX = "shield:"  # policies=[shield:PATH | shield:PLANNER]: the actor 
 LAST_PREFIX = "last:"  # policies=[last:PATH]: the run's final actor instead of the one chosen on validation seeds
 
 PAPER_TABLE2 = {
-    "E2Coop (paper)": {"reaction_s": "0.48 ± 0.05", "energy": "134.88 ± 8.3", "d_u2o": "38.70", "d_u2u": "40.31", "collision": "0"},
-    "CoDe (paper)": {"reaction_s": "0.007 ± 0.01", "energy": "75.93 ± 31.8", "d_u2o": "19.83", "d_u2u": "28.26", "collision": "3%"},
+    "E2Coop (paper)": {"reaction_s": "0.48 ± 0.05", "energy": "134.88 ± 8.3", "d_u2o": "38.70", "d_u2u": "40.31",
+                       "collision": "0"},
+    "CoDe (paper)": {"reaction_s": "0.007 ± 0.01", "energy": "75.93 ± 31.8", "d_u2o": "19.83", "d_u2u": "28.26",
+                     "collision": "3%"},
 }
 
 
@@ -119,7 +121,8 @@ class PlannerConfigs:
 class EvalConfig:
     env: EnvConfig = field(default_factory=lambda: EnvConfig(name="3u2o", n_uavs=3, n_obstacles=2))
     policies: list[str] = field(default_factory=lambda: ["e2coop", "orca", "apf", "straight"])
-    # metres beyond the safety distances that a ``shield:PATH`` or ``shield:PLANNER`` policy keeps (models.OneStepShield)
+    # metres beyond the safety distances that a ``shield:PATH`` or ``shield:PLANNER`` policy keeps
+    # (models.OneStepShield)
     shield_buffer: float = 1.0
     # turns of each sensed UAV that the shield checks (1: it keeps its velocity; k > 1: the worst of k)
     shield_other_turns: int = 1
@@ -212,7 +215,8 @@ def build_policy(spec: str, cfg: Any) -> Policy:
         return ShieldedPolicy(build_policy(path, cfg), buffer=float(cfg.shield_buffer),
                               other_turns=int(cfg.shield_other_turns))
     config = check_checkpoint(path, cfg.env.n_uavs, cfg.env.n_obstacles)
-    name = config.get('algo', {}).get('name', 'actor') + ("+shield" if shielded else "") + ("@last" if which == "last" else "")
+    name = (config.get('algo', {}).get('name', 'actor') + ("+shield" if shielded else "")
+            + ("@last" if which == "last" else ""))
     return ActorPolicy.from_checkpoint(path, device=cfg.device, label=f"{name}:{path}",
                                        shield_buffer=cfg.shield_buffer if shielded else None,
                                        shield_other_turns=int(cfg.shield_other_turns),
@@ -247,13 +251,15 @@ def check_policies(cfg: Any) -> None:
             try:
                 import rvo2  # noqa: F401  (the optional orca extra: only checked for when asked for)
             except ImportError:
-                raise EvalError("policy 'orca' needs the RVO2 library: pip install -c constraints.txt -e '.[orca]'") from None
+                raise EvalError("policy 'orca' needs the RVO2 library: "
+                                "pip install -c constraints.txt -e '.[orca]'") from None
     if not cfg.shield_buffer >= 0:
         raise EvalError(f"shield_buffer={cfg.shield_buffer} is invalid; allowed: metres >= 0")
     if not (isinstance(cfg.shield_other_turns, int) and cfg.shield_other_turns >= 1):
         raise EvalError(f"shield_other_turns={cfg.shield_other_turns} is invalid; allowed: an int >= 1")
     if cfg.episodes < 1 or cfg.batch_envs < 1 or cfg.threads < 1:
-        raise EvalError(f"episodes={cfg.episodes}, batch_envs={cfg.batch_envs}, threads={cfg.threads}: all must be >= 1")
+        raise EvalError(f"episodes={cfg.episodes}, batch_envs={cfg.batch_envs}, threads={cfg.threads}: "
+                        "all must be >= 1")
 
 
 def check_device_and_out_dir(cfg: Any) -> None:
@@ -273,7 +279,8 @@ def check_out_dir(out_dir: str) -> None:
         raise EvalError(f"out_dir={str(out_dir)!r} is invalid: {str(existing)!r} is a file, not a folder; "
                         "allowed: an existing folder or a new one")
     if not os.access(existing, os.W_OK | os.X_OK):
-        raise EvalError(f"out_dir={str(out_dir)!r} is invalid: {str(existing)!r} is not writable; allowed: a writable folder")
+        raise EvalError(f"out_dir={str(out_dir)!r} is invalid: {str(existing)!r} is not writable; "
+                        "allowed: a writable folder")
 
 
 def make_eval_env(cfg: Any, batch: int, seed: int, policy: Policy, record: bool = False):
@@ -396,8 +403,10 @@ def markdown_table(results: dict[str, dict[str, Any]], scenario: str, reward: st
         lines.append(
             f"| {label} | {_ms(r['reaction_ms_mean'], r['reaction_ms_std'])} | "
             f"{_ms(r['reaction_ms_planning_mean'], r['reaction_ms_planning_std'])} | "
-            f"{r['energy_episode_mean']:.2f} ± {r['energy_episode_std']:.2f} | {r['d_u2o_mean']:.2f} | {r['d_u2u_mean']:.2f} | "
-            f"{r['collision_rate']:.0%} | {r['success_rate']:.0%} | {r['episode_reward_mean']:.2f} ± {r['episode_reward_std']:.2f} | "
+            f"{r['energy_episode_mean']:.2f} ± {r['energy_episode_std']:.2f} | "
+            f"{r['d_u2o_mean']:.2f} | {r['d_u2u_mean']:.2f} | "
+            f"{r['collision_rate']:.0%} | {r['success_rate']:.0%} | "
+            f"{r['episode_reward_mean']:.2f} ± {r['episode_reward_std']:.2f} | "
             f"{r['exit_rate']:.0%} | {r['timeout_rate']:.0%} | {r['arrival_rate']:.0%} | "
             + (f"{r['shield_share']:.2%}, {r['shield_change']:.2f} |" if "shield_share" in r else "– |")
         )
@@ -413,7 +422,8 @@ def run_evaluation(cfg: Any) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict[str, Any]] = {}
     for spec in cfg.policies:
-        with tqdm(total=int(cfg.episodes), desc=str(spec)[:24], unit="ep", disable=not cfg.progress, dynamic_ncols=True) as bar:
+        with tqdm(total=int(cfg.episodes), desc=str(spec)[:24], unit="ep", disable=not cfg.progress,
+                  dynamic_ncols=True) as bar:
             label, summary = evaluate_policy(cfg, spec, bar)
         k = 2
         base_label = label

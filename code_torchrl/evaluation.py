@@ -56,7 +56,8 @@ def shield_share(changed: torch.Tensor, decisions: torch.Tensor, correction: tor
 
 
 @torch.no_grad()
-def evaluate(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase], seed: int, max_steps: int) -> TensorDictBase:
+def evaluate(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase], seed: int,
+             max_steps: int) -> TensorDictBase:
     """Per-episode metrics of ``policy`` on ``env.batch_size[0]`` seeded episodes (with
     :data:`SHIELD_COUNTS` over each first episode when the policy flies through the shield)."""
     env.set_seed(seed)
@@ -88,7 +89,8 @@ def summarise(metrics: TensorDictBase) -> dict[str, float]:
 
 
 # ---------------------------------------------------------------------- Table 2 loop
-def _pair_min_distances(env, before_uav: torch.Tensor, before_obs: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _pair_min_distances(env, before_uav: torch.Tensor, before_obs: torch.Tensor,
+                        active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-row minimum swept UAV–obstacle and UAV–UAV distance over the step just taken, ``[B]`` each.
 
     Recomputed from the environment's positions before and after the step (the same

@@ -7,10 +7,11 @@ A UAV runs the shared actor on its own observation, one step at a time:
 with ``N = 1`` onboard (any ``N`` works: a ground station can run several UAVs), ``H = 32``
 and a zero hidden state at the start of an episode. The exported graph is exactly the
 actor's feature map (if any: ``EgoFrameFeatures``, or the ``SetEncoder`` of
-``algo.actor_encoder=set``) followed by ``GRUActorNet.step`` (encoder → one GRU step → head → tanh), and for a run trained through the one-step safety
-shield (``train.shield=true``, as ``+preset=3u2o``) the shield after it: such an actor leans on
-the shield and flies poorly alone (docs/results/final-configuration.md), so the shield goes where the actor goes
-unless ``--no-shield`` says otherwise. It holds no episode logic. ``export.json`` beside the
+``algo.actor_encoder=set``) followed by ``GRUActorNet.step`` (encoder → one GRU step → head →
+tanh), and for a run trained through the one-step safety shield (``train.shield=true``, as
+``+preset=3u2o``) the shield after it: such an actor leans on the shield and flies poorly alone
+(docs/results/final-configuration.md), so the shield goes where the actor goes unless
+``--no-shield`` says otherwise. It holds no episode logic. ``export.json`` beside the
 files says what the graph holds.
 
     python -m code_torchrl.export runs/3u2o-ave/code/seed0/checkpoint.pt exported/   # writes actor.pt + actor.onnx

@@ -92,7 +92,8 @@ def view_box(episodes: list[Episode], margin: float = 25.0) -> tuple[float, floa
 
 def legend_handles(n_uavs: int) -> list:
     """Proxy artists for one figure legend: each UAV's colour, obstacles, targets, planned paths, safety discs."""
-    uavs = [Line2D([], [], color=UAV_COLOURS[i % len(UAV_COLOURS)], ls="--", marker="o", ms=3, label=f"UAV {i + 1} (flown)")
+    uavs = [Line2D([], [], color=UAV_COLOURS[i % len(UAV_COLOURS)], ls="--", marker="o", ms=3,
+                   label=f"UAV {i + 1} (flown)")
             for i in range(n_uavs)]
     return uavs + [
         Line2D([], [], color="#1f77b4", ls="--", marker="o", ms=3, label="obstacle (moved)"),
@@ -184,7 +185,8 @@ def save_gif(episodes: list[Episode], path: str | Path, fps: int = 4, zoom: bool
 def make_figures(cfg: Any) -> dict[str, str]:
     """Record every policy of ``cfg`` on the scenario of ``cfg.seed`` and write the PNG (and GIF)."""
     probe = type("C", (), {})()
-    probe.policies, probe.env, probe.episodes, probe.batch_envs, probe.threads = cfg.policies, cfg.env, 1, 1, cfg.threads
+    (probe.policies, probe.env, probe.episodes,
+     probe.batch_envs, probe.threads) = cfg.policies, cfg.env, 1, 1, cfg.threads
     probe.shield_buffer, probe.shield_other_turns = cfg.shield_buffer, cfg.shield_other_turns
     check_policies(probe)
     torch.set_num_threads(int(cfg.threads))

@@ -345,7 +345,8 @@ def learning_curves(runs: list[Run], window: int, out: Path) -> list[tuple[tuple
     rows = math.ceil(len(groups) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 4 * rows), squeeze=False)
     algos = _algos(runs)
-    colors = {algo: plt.get_cmap("tab10")(i % 10) for i, algo in enumerate(algos)}  # one colour per algorithm in every panel
+    # one colour per algorithm in every panel
+    colors = {algo: plt.get_cmap("tab10")(i % 10) for i, algo in enumerate(algos)}
     for ax, group in zip(axes.flat, groups):
         # runs shorter than the window are smoothed less, so that they still draw a curve
         shortest = min(len(r.rewards) for r in runs if r.group == group and r.rewards)
@@ -391,19 +392,22 @@ def _recorded(summaries: list[dict], key: str) -> str:
 
 def evaluation(finished: list[Run], out: Path) -> str:
     """``evaluation.md`` of the runs with a final test evaluation."""
-    lines = ["| scenario | algo | seeds | success rate | collision rate | eval reward | last actor: success | wall time (s) "
-             "| CPU time (s) | peak memory (MB) | reached 90 % (s) | reached 95 % (s) |", "|" + "---|" * 12]
+    lines = ["| scenario | algo | seeds | success rate | collision rate | eval reward | last actor: success "
+             "| wall time (s) | CPU time (s) | peak memory (MB) | reached 90 % (s) | reached 95 % (s) |",
+             "|" + "---|" * 12]
     for group in sorted({r.group for r in finished}):
         for algo in _algos(finished):
             summaries = [r.summary for r in finished if r.group == group and r.algo == algo]
             if summaries:
                 chosen = [s["eval"] for s in summaries]
                 lines.append(
-                    f"| {_setting(group)} | {algo} | {len(chosen)} | {_fmt_stats([c['success_rate'] for c in chosen])} | "
+                    f"| {_setting(group)} | {algo} | {len(chosen)} | "
+                    f"{_fmt_stats([c['success_rate'] for c in chosen])} | "
                     f"{_fmt([c['collision_rate'] for c in chosen])} | {_fmt([c['episode_reward'] for c in chosen])} | "
                     f"{_fmt([s.get('eval_last', s['eval'])['success_rate'] for s in summaries])} | "
                     f"{_fmt([s['wall_time_s'] for s in summaries])} | {_recorded(summaries, 'cpu_time_s')} | "
-                    f"{_recorded(summaries, 'peak_memory_mb')} | {_reached(summaries, '0.90')} | {_reached(summaries, '0.95')} |"
+                    f"{_recorded(summaries, 'peak_memory_mb')} | "
+                    f"{_reached(summaries, '0.90')} | {_reached(summaries, '0.95')} |"
                 )
     text = "\n".join(lines) + "\n"
     (out / "evaluation.md").write_text(text)
@@ -416,7 +420,8 @@ def test_metric_tables(finished: list[Run]) -> str:
     groups = sorted({r.group for r in finished})
     return "\n".join(
         _matrix(title, algos, [
-            (_setting(group), [_fmt_stats([r.summary["eval"][key] for r in finished if r.group == group and r.algo == algo])
+            (_setting(group), [_fmt_stats([r.summary["eval"][key] for r in finished
+                                           if r.group == group and r.algo == algo])
                                for algo in algos])
             for group in groups
         ])
@@ -432,7 +437,8 @@ def report(root: Path, out: Path | None = None, last: int = 100, window: int = 1
     skipped: list[str] = []
     runs = find_runs(root, skipped)
     if not runs:
-        raise ValueError(f"no runs under {str(root)!r}: expected folders with config.yaml and tensorboard/ or csv/ (written by code-train)")
+        raise ValueError(f"no runs under {str(root)!r}: "
+                         "expected folders with config.yaml and tensorboard/ or csv/ (written by code-train)")
     out = out or root / "report"
     out.mkdir(parents=True, exist_ok=True)
     empty = [r for r in runs if not r.rewards]
@@ -443,7 +449,8 @@ def report(root: Path, out: Path | None = None, last: int = 100, window: int = 1
         notes.append("unfinished (no summary.json; their logged episodes are used): "
                      + ", ".join(f"{r.path.relative_to(root)} ({len(r.rewards)} episodes)" for r in unfinished))
     if empty:
-        notes.append("without any logged episode (left out): " + ", ".join(str(r.path.relative_to(root)) for r in empty))
+        notes.append("without any logged episode (left out): "
+                     + ", ".join(str(r.path.relative_to(root)) for r in empty))
     if skipped:
         notes.append("unreadable (left out): " + "; ".join(skipped))
     if not has_rliable():

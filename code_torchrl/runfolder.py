@@ -51,7 +51,8 @@ class RunFolder:
         self.path = Path(path)
         self.checkpoint_path = self.path / CHECKPOINT
         if self.path.exists() and not self.path.is_dir():
-            raise ConfigError(f"run_dir={str(self.path)!r} is invalid: it is a file; allowed: a folder (new or a code-train run's)")
+            raise ConfigError(f"run_dir={str(self.path)!r} is invalid: it is a file; "
+                              "allowed: a folder (new or a code-train run's)")
         self.checkpoint: dict[str, Any] | None = None
         self.saved_config: dict[str, Any] | None = None
         self.summary: dict[str, Any] | None = None
@@ -64,7 +65,8 @@ class RunFolder:
             try:
                 self.summary = json.loads(summary_path.read_text())
             except ValueError as err:
-                raise ConfigError(f"{summary_path} cannot be read as JSON ({err}); move it aside or pass train.overwrite=true") from None
+                raise ConfigError(f"{summary_path} cannot be read as JSON ({err}); "
+                                  "move it aside or pass train.overwrite=true") from None
 
     def _saved_config(self) -> dict[str, Any] | None:
         """The config the folder's run trained with: the checkpoint's, else ``config.yaml``'s."""
@@ -80,14 +82,16 @@ class RunFolder:
             config = yaml.safe_load(path.read_text())
         except yaml.YAMLError as err:
             first = str(err).splitlines()[0] if str(err) else type(err).__name__
-            raise ConfigError(f"{path} is not valid YAML ({first}); move it aside or pass train.overwrite=true") from None
+            raise ConfigError(f"{path} is not valid YAML ({first}); "
+                              "move it aside or pass train.overwrite=true") from None
         if not isinstance(config, dict):
             return None
         try:  # earlier versions saved the config unresolved (e.g. algo.actor_features: ${.features})
             return resolved(config, config.get("run_dir"))
         except Exception as err:  # noqa: BLE001 (any OmegaConf resolution error: one line)
             first = (str(err).strip().splitlines() or [type(err).__name__])[0]
-            raise ConfigError(f"{path} cannot be resolved ({first}); move it aside or pass train.overwrite=true") from None
+            raise ConfigError(f"{path} cannot be resolved ({first}); "
+                              "move it aside or pass train.overwrite=true") from None
 
     # ------------------------------------------------------------------ decisions (read only)
     def check(self, cfg: DictConfig, allow_finished: bool = True) -> dict[str, Any] | None:

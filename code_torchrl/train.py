@@ -45,9 +45,9 @@ from code_torchrl.config import ConfigError, composition_error, register_configs
 from code_torchrl.environment import make_env
 from code_torchrl.evaluation import evaluate, shield_counts, shield_share, summarise
 from code_torchrl.models import CategoricalGRUActor, OneStepShield
-from code_torchrl.shield_feedback import MarginShaping, shield_feedback
 from code_torchrl.runfolder import CHECKPOINT, LEGACY_BUFFER, SUMMARY, RunFolder, buffer_name, remove_if_empty
 from code_torchrl.runtime import peak_memory_mb, retain_freed_memory
+from code_torchrl.shield_feedback import MarginShaping, shield_feedback
 from code_torchrl.trained_actor import load_networks
 
 EPISODE_SCALARS = ("episode_reward", "success", "collision", "min_dist_u2o", "min_dist_u2u", "energy", "steps")
@@ -55,7 +55,8 @@ TIMERS = ("collection_s", "update_s", "evaluation_s")
 # final test metrics written beside the settings, so TensorBoard's HParams view links the two
 HPARAM_METRICS = {
     "hparams/test_success_rate": ("eval", "success_rate"), "hparams/test_collision_rate": ("eval", "collision_rate"),
-    "hparams/test_episode_reward": ("eval", "episode_reward"), "hparams/test_last_success_rate": ("eval_last", "success_rate"),
+    "hparams/test_episode_reward": ("eval", "episode_reward"),
+    "hparams/test_last_success_rate": ("eval_last", "success_rate"),
     "hparams/train_last100_reward_mean": ("train_last100_reward_mean", None),
 }
 
@@ -118,7 +119,9 @@ def make_collector(cfg: DictConfig, env: TransformedEnv, learner: Learner) -> Co
     if workers == 0:
         return Collector(env, learner.policy, **common)
     per_worker = n // workers
-    factories = [functools.partial(make_env, with_safety_margin(cfg), per_worker, cfg.seed + 1000 * (i + 1), learner.actor) for i in range(workers)]
+    factories = [functools.partial(make_env, with_safety_margin(cfg), per_worker, cfg.seed + 1000 * (i + 1),
+                                   learner.actor)
+                 for i in range(workers)]
     return Collector(factories, learner.policy, num_collectors=workers, sync=True, **common)
 
 
@@ -164,17 +167,20 @@ class Trainer:
         self.shaping = None
         if cfg.train.margin_shaping:
             if self.learner.on_policy:
-                raise ConfigError(f"train.margin_shaping={cfg.train.margin_shaping} is invalid with algo={cfg.algo.name}: "
+                raise ConfigError(f"train.margin_shaping={cfg.train.margin_shaping} is invalid "
+                                  f"with algo={cfg.algo.name}: "
                                   "it shapes the replayed episodes of an off-policy learner")
             base = self.val_env.base_env  # the task's distances, not train.safety_margin's widened ones
             self.shaping = MarginShaping(base.rules, base.n_uavs, base.n_obstacles, cfg.train.margin_shaping,
                                          gamma=float(cfg.algo.gamma))
         if cfg.train.shield_anneal_episodes and (not cfg.train.shield or cfg.train.collector_workers):
-            raise ConfigError(f"train.shield_anneal_episodes={cfg.train.shield_anneal_episodes} needs train.shield=true "
+            raise ConfigError(f"train.shield_anneal_episodes={cfg.train.shield_anneal_episodes} "
+                              "needs train.shield=true "
                               "and train.collector_workers=0 (the schedule is set on this process's policy)")
         # what the replay learns from the shield's corrections (code_torchrl.shield_feedback)
         self.shield_imitation = float(getattr(self.learner.loss, "shield_imitation", 0.0))
-        for key, value in (("train.shield_penalty", cfg.train.shield_penalty), ("algo.shield_imitation", self.shield_imitation)):
+        for key, value in (("train.shield_penalty", cfg.train.shield_penalty),
+                           ("algo.shield_imitation", self.shield_imitation)):
             if value and not cfg.train.shield:
                 raise ConfigError(f"{key}={value} needs train.shield=true: it learns from the shield's corrections")
             if value and self.learner.on_policy:
@@ -266,7 +272,8 @@ class Trainer:
             saved = load_checkpoint(buffer_path, map_location=self.cfg.device)
             if name != LEGACY_BUFFER and saved.get("episodes") != self.episodes:
                 raise ValueError(f"{buffer_path} holds the buffer of episode {saved.get('episodes')}, "
-                                 f"but {self.checkpoint_path} is at episode {self.episodes}; they do not belong together")
+                                 f"but {self.checkpoint_path} is at episode {self.episodes}; "
+                                 "they do not belong together")
             self.buffer.load_state_dict(saved["buffer"])
         else:
             logging.getLogger(__name__).warning(
@@ -323,7 +330,8 @@ class Trainer:
 
     def _evaluate(self) -> dict[str, float]:
         """Validation episodes; keeps the best actor so far (success rate, then reward)."""
-        metrics = evaluate(self.val_env, self.learner.eval_policy, self.cfg.train.validation_seed, self.cfg.env.max_steps)
+        metrics = evaluate(self.val_env, self.learner.eval_policy, self.cfg.train.validation_seed,
+                           self.cfg.env.max_steps)
         result = summarise(metrics)
         for key, value in result.items():
             self.logger.log_scalar(f"eval/{key}", value, step=self.episodes)
@@ -383,7 +391,8 @@ class Trainer:
         self.start, self.cpu_start = time.perf_counter(), time.process_time()
         self._anneal_shield()  # a resumed run continues the schedule where it stopped
         collector = make_collector(cfg, self.env, self.learner)
-        bar = tqdm(total=cfg.train.episodes, initial=self.episodes, disable=not cfg.train.progress, unit="ep", dynamic_ncols=True)
+        bar = tqdm(total=cfg.train.episodes, initial=self.episodes, disable=not cfg.train.progress, unit="ep",
+                   dynamic_ncols=True)
         next_eval = (self.episodes // cfg.train.eval_every + 1) * cfg.train.eval_every
         next_ckpt = (self.episodes // cfg.train.checkpoint_every + 1) * cfg.train.checkpoint_every
         info: dict[str, float] = {}
@@ -553,7 +562,8 @@ def app(cfg: DictConfig) -> dict[str, Any]:
         f"code-train: {summary['algo']} on {summary['env']}/r_{summary['reward']} seed {summary['seed']}: "
         f"{summary['episodes']} episodes in {summary['wall_time_s']:.0f} s; last-100 training reward "
         f"{summary['train_last100_reward_mean']:.2f} ± {summary['train_last100_reward_std']:.2f}; "
-        f"test success {ev.get('success_rate', float('nan')):.2%}, collisions {ev.get('collision_rate', float('nan')):.2%} "
+        f"test success {ev.get('success_rate', float('nan')):.2%}, "
+        f"collisions {ev.get('collision_rate', float('nan')):.2%} "
         f"(actor chosen on validation seeds at episode {summary['eval_best_episode']}; last actor: "
         f"{summary['eval_last'].get('success_rate', float('nan')):.2%} success)\n"
         + (f"  TensorBoard: tensorboard --logdir {summary['tensorboard']}\n" if cfg.logger == "tensorboard"

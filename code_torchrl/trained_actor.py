@@ -108,7 +108,8 @@ def load_networks(learner: Learner, checkpoint_path: str | os.PathLike, algo: st
              if k.startswith(_NETWORK_PREFIXES)}
     wanted = {k for k in own if k.startswith(_NETWORK_PREFIXES)}
     if set(saved) != wanted or any(own[k].shape != saved[k].shape for k in wanted):
-        encoders = ", ".join(f"algo.{key}={saved_cfg.algo.get(key, 'flat')}" for key in ("actor_encoder", "critic_encoder"))
+        encoders = ", ".join(f"algo.{key}={saved_cfg.algo.get(key, 'flat')}"
+                             for key in ("actor_encoder", "critic_encoder"))
         raise ConfigError(f"{config_key}={path!r} is invalid here: its networks ({encoders}, "
                           f"{saved_cfg.env.n_uavs}U{saved_cfg.env.n_obstacles}O) do not fit this run's; flat encoders "
                           "fix the swarm size, algo.actor_encoder=set and algo.critic_encoder=set carry over")

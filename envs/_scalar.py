@@ -88,7 +88,8 @@ class ScalarKernel:
         mind_uu = min(uu0, math.sqrt(o["min_uu"]) if o["min_uu"] < math.inf else no_pair)
         mind_uo = min(uo0, math.sqrt(o["min_uo"]) if o["min_uo"] < math.inf else no_pair)
         timed_out = steps >= self.rules.max_steps
-        term = o["hit"] or o["success"] or (self.exit_terminates and o["outside"]) or (self.timeout_terminates and timed_out)
+        term = (o["hit"] or o["success"] or (self.exit_terminates and o["outside"])
+                or (self.timeout_terminates and timed_out))
         trunc = not term and (timed_out or o["outside"])
         coll, succ = coll0 or o["hit"], succ0 or o["success"]
         flat = f32(o["obs"] + o["state"] + o["r"] + [o["team"]] * n + path + energy + [ep_rew, mind_uu, mind_uo])
@@ -245,7 +246,8 @@ class ScalarKernel:
                 seen = d2 <= r2 and present[j] and (not use_fov or rx * hx + ry * hy >= cosh * math.sqrt(d2))
                 vis.append(seen)
                 if seen:
-                    obs += [rx * inv_r, ry * inv_r, PD[4 * j + 2] * inv_sdt, PD[4 * j + 3] * inv_sdt, 0.0, 0.0, 0.0, 0.0]
+                    obs += [rx * inv_r, ry * inv_r, PD[4 * j + 2] * inv_sdt, PD[4 * j + 3] * inv_sdt,
+                            0.0, 0.0, 0.0, 0.0]
                 else:
                     obs += [0.0] * 8
         state = []

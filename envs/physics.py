@@ -9,7 +9,8 @@ from __future__ import annotations
 import torch
 
 
-def swept_distance(p_a: torch.Tensor, v_a: torch.Tensor, p_b: torch.Tensor, v_b: torch.Tensor, dt: float) -> torch.Tensor:
+def swept_distance(p_a: torch.Tensor, v_a: torch.Tensor, p_b: torch.Tensor, v_b: torch.Tensor,
+                   dt: float) -> torch.Tensor:
     """Minimum distance between two points moving linearly over one step.
 
     ``p_*`` are positions at the start of the step and ``v_*`` constant velocities, all

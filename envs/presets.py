@@ -157,11 +157,13 @@ class E2CoopAuthorsEpisode:
         self.env, self.speed, self.formation = env, _check_speed(speed), bool(formation)
         self.moving_slots = bool(moving_slots)
         if centre_step is not None and not (math.isfinite(centre_step) and centre_step >= 0):
-            raise ValueError(f"E2CoopAuthorsEpisode: centre_step={centre_step!r} is invalid; allowed: None or a number >= 0")
+            raise ValueError(f"E2CoopAuthorsEpisode: centre_step={centre_step!r} is invalid; "
+                             "allowed: None or a number >= 0")
         if steps not in STEP_RULES:
             raise ValueError(f"E2CoopAuthorsEpisode: steps={steps!r} is invalid; allowed: {' | '.join(STEP_RULES)}")
         if steps == "authors" and not self.formation:
-            raise ValueError("E2CoopAuthorsEpisode: steps='authors' needs formation=True (the steps depend on the slots)")
+            raise ValueError("E2CoopAuthorsEpisode: steps='authors' needs formation=True "
+                             "(the steps depend on the slots)")
         self.steps = steps
         if steps == "authors" and centre_step is None:
             centre_step = E2COOP_AUTHORS["formation_step"]

@@ -171,7 +171,8 @@ def save_episode_gif(frames_or_env, path: str | Path, *, fps: float = 5.0, env_i
     else:
         frames = episode_frames(frames_or_env, env_index, **kwargs)
     if not frames:
-        raise ValueError("save_episode_gif: no frames; allowed: a non-empty list of [H, W, 3] uint8 arrays or a recorded env")
+        raise ValueError("save_episode_gif: no frames; "
+                         "allowed: a non-empty list of [H, W, 3] uint8 arrays or a recorded env")
     for f in frames:
         if not (isinstance(f, np.ndarray) and f.ndim == 3 and f.shape[-1] == 3 and f.dtype == np.uint8):
             raise ValueError("save_episode_gif: every frame must be an [H, W, 3] uint8 numpy array")

@@ -38,7 +38,8 @@ Policy = Callable[[TensorDictBase], TensorDictBase]
 
 #: the keys of a step's outputs in the compiled kernel's order (the outputs, then the new metrics)
 STEP_KEYS: tuple[Key, ...] = tuple(
-    ("agents", key) if key in ("observation", "visible", "individual_reward", "reward") else (key,) for key in OUTPUT_KEYS
+    ("agents", key) if key in ("observation", "visible", "individual_reward", "reward") else (key,)
+    for key in OUTPUT_KEYS
 ) + tuple(("metrics", key) for key in METRIC_KEYS)
 
 
@@ -391,7 +392,8 @@ class DirectRollout:
         after = buffers.root_views(t + 1)
         if not idx.numel():
             return own.carried
-        if idx.numel() == env.batch_size[0]:  # a full reset (every environment at once, at B = 1 every time): TorchRL's path
+        # a full reset (every environment at once, at B = 1 every time): TorchRL's path
+        if idx.numel() == env.batch_size[0]:
             root = env.maybe_reset(build(template, {**after, **own.carried}))
             split = split_root(root, after, list(own.carried)) if type(root) is TensorDict else None
             if split is None:

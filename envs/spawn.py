@@ -11,8 +11,8 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from .rules import TaskRules
 from .native import fill_columns, put_columns
+from .rules import TaskRules
 from .scenario import ScenarioTensors, sample_scenarios
 from .workspace import Workspace
 

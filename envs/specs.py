@@ -14,7 +14,8 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from .rules import LEAVE_ARENA, REWARD_DIRECTIONS, REWARD_MODES, TIMEOUTS
 
-METRIC_KEYS = ("min_dist_u2o", "min_dist_u2u", "collision", "success", "path_length", "energy", "episode_reward", "steps")
+METRIC_KEYS = ("min_dist_u2o", "min_dist_u2u", "collision", "success", "path_length", "energy", "episode_reward",
+               "steps")
 
 _POSITIVE = ("arena_width", "arena_length", "dt", "uav_speed", "sensing_range", "d_obs", "d_v2v", "target_radius",
              "formation_spacing")
@@ -57,8 +58,10 @@ def check_arguments(args: Mapping[str, Any]) -> int:
     for name, allowed in (("reward", tuple(REWARD_MODES)), ("reward_direction", REWARD_DIRECTIONS),
                           ("leave_arena", LEAVE_ARENA), ("timeout", TIMEOUTS)):
         _require(args[name] in allowed, name, args[name], " | ".join(allowed))
-    _require(isinstance(args["absorbing_success"], bool), "absorbing_success", args["absorbing_success"], "true | false")
-    _require(_is_number(args["r_energy"]) and args["r_energy"] >= 0, "r_energy", args["r_energy"], "a finite number >= 0")
+    _require(isinstance(args["absorbing_success"], bool), "absorbing_success", args["absorbing_success"],
+             "true | false")
+    _require(_is_number(args["r_energy"]) and args["r_energy"] >= 0, "r_energy", args["r_energy"],
+             "a finite number >= 0")
     _require(isinstance(args["observe_time"], bool), "observe_time", args["observe_time"], "true | false")
     for name in _FINITE:
         _require(_is_number(args[name]), name, args[name], "a finite number")

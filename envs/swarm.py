@@ -137,7 +137,8 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         self.obstacle_speed = float(obstacle_speed)
         self.scenario_kwargs = dict(
             n_uavs=n_uavs, n_obstacles=n_obstacles, arena_width=float(arena_width), arena_length=float(arena_length),
-            uav_speed=float(uav_speed), obstacle_speed=float(obstacle_speed), formation_spacing=float(formation_spacing),
+            uav_speed=float(uav_speed), obstacle_speed=float(obstacle_speed),
+            formation_spacing=float(formation_spacing),
             n_waypoints=n_waypoints, path_jitter=float(path_jitter), meet_time=tuple(float(t) for t in meet_time),
             approach_cone_deg=float(approach_cone_deg), aim_jitter=float(aim_jitter),
         )
@@ -325,7 +326,8 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         """New episodes in the environments ``idx`` (a non-empty index tensor); their reset outputs, k rows."""
         self._begin_episodes(idx)
         obs, visible, state = self._observe_rows(idx, self._metric["steps"])
-        return self._reset_rows(obs, visible, state, {key: val.index_select(0, idx) for key, val in self._metric.items()})
+        return self._reset_rows(obs, visible, state,
+                                {key: val.index_select(0, idx) for key, val in self._metric.items()})
 
     def _observe_rows(self, idx: torch.Tensor, steps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Observation, visibility and state of the environments ``idx`` only (k rows): the new episodes'."""
@@ -390,7 +392,8 @@ class SwarmAvoidanceEnv(StateAccess, EnvBase):
         return self._pack(
             {"observation": out["observation"], "visible": out["visible"],
              "individual_reward": out["individual_reward"], "reward": out["reward"]},
-            {"state": out["state"], "done": out["done"], "terminated": out["terminated"], "truncated": out["truncated"]},
+            {"state": out["state"], "done": out["done"],
+             "terminated": out["terminated"], "truncated": out["truncated"]},
         )
 
     def _action(self, tensordict: TensorDictBase) -> torch.Tensor:

@@ -139,14 +139,16 @@ class Workspace:
         kn = K * n
         self.sq_others = flat[: 2 * kn].view(K, n, 2, B)
         self.sq_others_x, self.sq_others_y = self.sq_others[:, :, 0], self.sq_others[:, :, 1]
-        self.dist2_now, self.bearing_dot, self.fov_bound = (flat[(2 + i) * kn: (3 + i) * kn].view(K, n, B) for i in range(3))
+        self.dist2_now, self.bearing_dot, self.fov_bound = (flat[(2 + i) * kn: (3 + i) * kn].view(K, n, B)
+                                                            for i in range(3))
         # region `masks` 4 × [K, n, B]: penalties and masked distances, then visibility weights
         self.masks = z(4, K, n, B)
         self.penalty_others_rows = self.masks[0].view(K * n, B)
         self.penalty_others, self.penalty_pairs, self.dist2_checked = self.masks[0], self.masks[1], self.masks[2]
         self.dist2_checked_uu = self.dist2_checked[: n - 1].view((n - 1) * n, B)
         self.dist2_checked_uo = self.dist2_checked[n - 1:].view(m * n, B)
-        self.in_fov, self.present_others, self.pos_weight, self.vel_weight = self.masks[0], self.masks[1], self.masks[2], self.masks[3]
+        self.in_fov, self.present_others, self.pos_weight, self.vel_weight = (self.masks[0], self.masks[1],
+                                                                              self.masks[2], self.masks[3])
         self.present_others_rows = self.present_others.view(K * n, B)
         self.pos_weight_b, self.vel_weight_b = self.pos_weight.unsqueeze(2), self.vel_weight.unsqueeze(2)
         self.min_dist2 = table(float("inf"), 2, B)  # UAV–UAV, UAV–obstacle
@@ -154,7 +156,8 @@ class Workspace:
         self.min_dist = z(2, B)
         self.min_dist_uu, self.min_dist_uo = self.min_dist[0], self.min_dist[1]
         self.hits = z(2, B)
-        self.hit, self.success, self.terminated, self.ended, self.left_arena, self.all_arrived = (z(B) for _ in range(6))
+        (self.hit, self.success, self.terminated,
+         self.ended, self.left_arena, self.all_arrived) = (z(B) for _ in range(6))
         self.terminated_1, self.ended_1 = self.terminated.view(B, 1), self.ended.view(B, 1)
         self.vec2 = z(n, 2, B)
         self.vec2_x, self.vec2_y = self.vec2[:, 0], self.vec2[:, 1]
@@ -169,7 +172,8 @@ class Workspace:
         self.below_arena_rows = self.below_arena.view(2 * n, B)
         self.arena = torch.tensor(rules.arena, **f32).view(1, 2, 1)
         self.inv_arena = 1.0 / self.arena
-        self.heading_offsets = torch.tensor([math.pi, 1.5 * math.pi], **f32).view(1, 2, 1)  # h + π − these = (h, h − π/2)
+        # h + π − these = (h, h − π/2)
+        self.heading_offsets = torch.tensor([math.pi, 1.5 * math.pi], **f32).view(1, 2, 1)
         self.safety2 = torch.tensor([[rules.d_v2v ** 2], [rules.d_obs ** 2]], **f32)  # squared UAV–UAV, UAV–obstacle
 
         # ---------------------------------------------------------------- observation and state

@@ -144,7 +144,7 @@ def main(argv=None) -> dict:
         for batch in collector:  # [k, t] complete episodes, padded in time
             k = batch.shape[0]
             mask = batch[MASK_KEY]
-            team_reward = batch["next", *env.reward_key].mean((-2, -1))  # [k, t]: identical for all agents
+            team_reward = batch[("next", *env.reward_key)].mean((-2, -1))  # [k, t]: identical for all agents
             episode_reward = (team_reward * mask).sum(-1).mean().item()
             episodes += k
             exploration.step(k)

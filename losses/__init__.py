@@ -16,7 +16,6 @@ from .diagnostics import MaskedShift, masked_shift
 from .episode import EpisodeBatch, EpisodeLoss
 from .iql import IQLLoss
 from .maddpg import MADDPGLoss
-from .ppo import EpisodePPOLoss
 from .ops import (
     agent_features,
     coalition_counterfactuals,
@@ -31,6 +30,7 @@ from .ops import (
     td_target,
     uniform_action_sampler,
 )
+from .ppo import EpisodePPOLoss
 from .shapley import ShapleyLoss, exact_coalitions, permutation_coalitions, random_permutations
 from .vdn import VDNLoss
 

@@ -84,8 +84,8 @@ class AgentQLoss(EpisodeLoss):
         if mixer not in _MIXERS:
             raise ValueError(f"mixer={mixer!r} is invalid; allowed: 'vdn' or None")
         if agent_rewards and mixer is not None:
-            raise ValueError(f"agent_rewards=True is invalid with mixer={mixer!r} (its sum of Q_i regresses on the team "
-                             "reward); allowed: mixer=None, independent learners")
+            raise ValueError(f"agent_rewards=True is invalid with mixer={mixer!r} "
+                             "(its sum of Q_i regresses on the team reward); allowed: mixer=None, independent learners")
         check_loss_args(n_agents=n_agents, gamma=gamma, action_penalty=action_penalty, value_loss=value_loss)
         super().__init__()
         self.n_agents = n_agents
@@ -102,7 +102,8 @@ class AgentQLoss(EpisodeLoss):
         """``Q_tot [*]`` of per-agent values ``q [*, n]`` through the VDN mixer."""
         return self.vdn(q.unsqueeze(-1)).squeeze(-1)
 
-    def agent_values(self, params, observation: torch.Tensor, action: torch.Tensor, vector: bool = False) -> torch.Tensor:
+    def agent_values(self, params, observation: torch.Tensor, action: torch.Tensor,
+                     vector: bool = False) -> torch.Tensor:
         """``Q_i(o_i, a_i)`` ``[*, n]`` for ``observation [*, n, *obs_shape]`` and ``action [*, n]``
         (``[*, n, d]`` with ``vector``, for a ``TensorDictModule`` critic)."""
         if self.td_critic:
@@ -115,7 +116,8 @@ class AgentQLoss(EpisodeLoss):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         # [N] valid steps; a TensorDictModule critic takes actions of any dimension d
-        batch, loc, next_loc = self.compact_with_actor(self.checked_batch(tensordict, scalar_actions=not self.td_critic))
+        batch, loc, next_loc = self.compact_with_actor(
+            self.checked_batch(tensordict, scalar_actions=not self.td_critic))
 
         vec = batch.vector_actions
         q = self.agent_values(self.value_network_params, batch.observation, batch.action, vec)  # [N, n]
@@ -132,8 +134,8 @@ class AgentQLoss(EpisodeLoss):
             reward = batch.reward.unsqueeze(-1)
             if self.agent_rewards:
                 if batch.agent_reward is None or batch.agent_reward.shape[-1] != self.n_agents:
-                    raise ValueError(f"agent_rewards=True needs one reward per agent [E, T, n={self.n_agents}, 1] under "
-                                     f"('next', {self.tensor_keys.reward!r}); the batch has one per step")
+                    raise ValueError(f"agent_rewards=True needs one reward per agent [E, T, n={self.n_agents}, 1] "
+                                     f"under ('next', {self.tensor_keys.reward!r}); the batch has one per step")
                 reward = batch.agent_reward
             y = td_target(reward, batch.terminated.unsqueeze(-1), q_next, self.gamma)
             loss_actor = -q_pi.mean()

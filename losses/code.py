@@ -59,7 +59,8 @@ def critic_baseline(
             raise ValueError("the counterfactual baseline needs its samples [*, n, J, K(, d)]; got samples=None")
         cf, cmask = coalition_counterfactuals(action, samples, vector=vector)  # [*, n, J, K, n(, d)]
         cf, cmask = cf.reshape(*lead, -1, n, *comp), cmask.reshape(*lead, -1, n)
-        q = _chunked_over_steps(lambda rows: loss._critic(params, *_rows(rows, st, ob, cf, cmask)), lead, cf.shape[len(lead)])
+        q = _chunked_over_steps(lambda rows: loss._critic(params, *_rows(rows, st, ob, cf, cmask)), lead,
+                                cf.shape[len(lead)])
         return q.reshape(*lead, n, -1).mean(-1)
 
 
@@ -253,7 +254,8 @@ class CoDeLoss(MADDPGLoss):
         with torch.no_grad():
             shape = (loc.shape[0], k, *loc.shape[1:])  # [N, K, n(, d)]
             samples = self.action_sampler(torch.Size(shape), loc.device, loc.dtype)
-            joint = torch.stack([replace_agent_actions(batch.action, samples[:, j], vector=vector) for j in range(k)], 1)
+            joint = torch.stack([replace_agent_actions(batch.action, samples[:, j], vector=vector)
+                                 for j in range(k)], 1)
             st = None if batch.state is None else batch.state.unsqueeze(-2)
             q = self._critic(self._cached_detached_value_params, st, obs_j.unsqueeze(-2), joint.flatten(1, 2))
             best, index = q.unflatten(1, (k, n)).max(1)  # [N, n]

@@ -17,7 +17,6 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-
 from .episode import EpisodeLoss
 from .ops import check_loss_args, epsilon_mixed_probs, pad_valid, td_lambda_targets
 
@@ -119,10 +118,11 @@ class ComaLoss(EpisodeLoss):
             raise ValueError(f"entropy_coef={entropy_coef!r} is invalid; allowed: a float >= 0")
         if target_entropy_weight is not None:
             if not 0.0 < target_entropy_weight <= 1.0:
-                raise ValueError(f"target_entropy_weight={target_entropy_weight!r} is invalid; allowed: None or a float in (0, 1]")
+                raise ValueError(f"target_entropy_weight={target_entropy_weight!r} is invalid; "
+                                 "allowed: None or a float in (0, 1]")
             if entropy_coef <= 0.0:
-                raise ValueError(f"entropy_coef={entropy_coef!r} is invalid with a target entropy; allowed: a float > 0 "
-                                 "(the initial alpha)")
+                raise ValueError(f"entropy_coef={entropy_coef!r} is invalid with a target entropy; "
+                                 "allowed: a float > 0 (the initial alpha)")
         super().__init__()
         self.n_agents, self.n_bins = n_agents, n_bins
         self.gamma, self.td_lambda, self.entropy_coef = float(gamma), float(td_lambda), float(entropy_coef)
@@ -172,7 +172,8 @@ class ComaLoss(EpisodeLoss):
 
         logits = self.actor_outputs(batch, k.logits)  # [E, T + 1, n, U]
         if logits.shape[-1] != self.n_bins:
-            raise ValueError(f"the actor writes {logits.shape[-1]} logits but the loss was built with n_bins={self.n_bins}")
+            raise ValueError(f"the actor writes {logits.shape[-1]} logits "
+                             f"but the loss was built with n_bins={self.n_bins}")
         probs = epsilon_mixed_probs(logits[:, :-1], eps)  # [E, T, n, U]
         next_probs = epsilon_mixed_probs(logits[:, 1:].detach(), eps)
         # next joint action: the one taken at t + 1, or (after an episode's last step) a policy sample

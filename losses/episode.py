@@ -270,7 +270,8 @@ class EpisodeLoss(LossModule):
         if tensordict.batch_dims != 2:
             allowed = "[E, T] or flat transitions [B]" if self.accepts_transitions else "[E, T] of whole episodes"
             raise ValueError(
-                f"{type(self).__name__} expects an episode batch {allowed}; got batch_size {tuple(tensordict.batch_size)}"
+                f"{type(self).__name__} expects an episode batch {allowed}; "
+                f"got batch_size {tuple(tensordict.batch_size)}"
             )
         k = self.tensor_keys
         E, T = tensordict.batch_size
@@ -343,7 +344,8 @@ class EpisodeLoss(LossModule):
         if scalar_actions:
             self.require_scalar_actions(batch)
         if batch.n_agents != self.n_agents:
-            raise ValueError(f"the batch has {batch.n_agents} agents but the loss was built with n_agents={self.n_agents}")
+            raise ValueError(f"the batch has {batch.n_agents} agents "
+                             f"but the loss was built with n_agents={self.n_agents}")
         return batch
 
     def compact_with_actor(self, batch: EpisodeBatch) -> tuple[EpisodeBatch, torch.Tensor, torch.Tensor]:
@@ -356,7 +358,8 @@ class EpisodeLoss(LossModule):
         loc, next_loc = batch.valid(loc_all[:, :-1]), batch.valid(loc_all[:, 1:]).detach()
         return batch.compact(), loc, next_loc
 
-    def actor_outputs(self, batch: EpisodeBatch, out_key: NestedKey, params: TensorDictBase | None = None) -> torch.Tensor:
+    def actor_outputs(self, batch: EpisodeBatch, out_key: NestedKey,
+                      params: TensorDictBase | None = None) -> torch.Tensor:
         """The actor's ``out_key`` over the ``T + 1`` observations, ``[E, T + 1, n, ...]``.
 
         The recurrent rollout of :meth:`actor_rollout` for actors writing more than one
@@ -400,7 +403,8 @@ class EpisodeLoss(LossModule):
             return
         if self.td_critic_input is None:
             inner = getattr(critic, "module", None)
-            hint = f" (its inner module, {type(inner).__name__}, may be passed if it has that signature)" if inner is not None else ""
+            hint = (f" (its inner module, {type(inner).__name__}, may be passed if it has that signature)"
+                    if inner is not None else "")
             raise TypeError(
                 f"{type(self).__name__}: the critic is a TensorDictModule ({type(critic).__name__}); allowed: an "
                 f"nn.Module called with tensors, {self.critic_signature}{hint}"

@@ -294,7 +294,8 @@ class MADDPGLoss(EpisodeLoss):
         return (self.tensor_keys.shield_action, self.tensor_keys.shield_changed)
 
     def _shield_imitation(self, tensordict: TensorDictBase, mask: torch.Tensor, loc: torch.Tensor) -> torch.Tensor:
-        """The mean of ``(pi(tau_i) - a^shield_i)^2`` over the changed decisions of the valid steps (``loc [N, n(, d)]``)."""
+        """The mean of ``(pi(tau_i) - a^shield_i)^2`` over the changed decisions of the valid steps
+        (``loc [N, n(, d)]``)."""
         target = tensordict.get(self.tensor_keys.shield_action)[mask].reshape(loc.shape)
         changed = tensordict.get(self.tensor_keys.shield_changed)[mask].reshape(loc.shape[:2]).to(loc.dtype)
         err = (loc - target.to(loc.dtype)).pow(2)
@@ -304,8 +305,10 @@ class MADDPGLoss(EpisodeLoss):
 
     def _value_loss(self, batch: EpisodeBatch, obs_j, next_obs_j, next_loc, padded: EpisodeBatch):
         present = self._dropout_mask(batch.action, batch.mask.ndim)
-        action = batch.action if present is None else mask_agent_actions(batch.action, present, vector=batch.vector_actions)
-        q_all = self._critic(self.value_network_params, batch.state, obs_j, action, present, every_member=True)  # [N, k]
+        action = (batch.action if present is None
+                  else mask_agent_actions(batch.action, present, vector=batch.vector_actions))
+        q_all = self._critic(self.value_network_params, batch.state, obs_j, action, present,
+                             every_member=True)  # [N, k]
         with torch.no_grad():
             q_next = self._critic(self.target_value_network_params, batch.next_state, next_obs_j, next_loc,
                                   every_member=True).amin(-1)  # clipped double Q with an ensemble

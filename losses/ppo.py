@@ -119,8 +119,8 @@ class EpisodePPOLoss(MAPPOLoss):
         is_init[:, 0] = True
         stored = tensordict.get(actor.is_init_key, None)
         if stored is not None and bool((stored.reshape(E, T, -1)[:, 1:].any(-1) & self._mask(tensordict)[:, 1:]).any()):
-            raise ValueError(f"'{actor.is_init_key}' is true after t = 0 in a valid step: {type(self).__name__} needs one "
-                             "episode per row (the collector's padded trajectories)")
+            raise ValueError(f"'{actor.is_init_key}' is true after t = 0 in a valid step: "
+                             f"{type(self).__name__} needs one episode per row (the collector's padded trajectories)")
         fresh = TensorDict({actor.observation_key: tensordict.get(actor.observation_key), actor.is_init_key: is_init},
                            batch_size=[E, T], device=tensordict.device)
         params = self.actor_network_params if params is None else params

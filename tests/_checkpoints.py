@@ -26,7 +26,8 @@ def write_untrained_checkpoint(path: Path, env: str = "3u2o", seed: int = 0, ove
     torch.manual_seed(seed)
     algo, task = algo_config(cfg.algo), TaskSpec.of(make_env(cfg, 1, 0))
     learner = algo.build(task, ExplorationConfig(**cfg.exploration))
-    save_checkpoint(path, {"format": 3, "config": OmegaConf.to_container(cfg, resolve=True), "learner": learner.state_dict(),
+    save_checkpoint(path, {"format": 3, "config": OmegaConf.to_container(cfg, resolve=True),
+                           "learner": learner.state_dict(),
                            "actor_spec": dataclasses.asdict(algo.actor_spec(task))})
     return path
 

@@ -38,7 +38,8 @@ def test_every_configured_algorithm_is_registered_with_its_own_config():
         assert cfg.algo.name == name and OmegaConf.get_type(cfg.algo) is ALGORITHMS[name]
 
 
-@pytest.mark.parametrize("algo, key", [("vdn", "n_bins"), ("coma", "tau"), ("maddpg", "num_samples"), ("iql", "twin_critic")])
+@pytest.mark.parametrize("algo, key", [("vdn", "n_bins"), ("coma", "tau"), ("maddpg", "num_samples"),
+                                       ("iql", "twin_critic")])
 def test_a_key_the_algorithm_lacks_is_rejected_at_composition(algo, key):
     with pytest.raises(ConfigCompositionException) as err:
         make_cfg(".", f"algo={algo}", f"algo.{key}=1", small=False)

@@ -19,7 +19,8 @@ KEYS = {"episodes", "states", "collided", "eps", "n_bins", "straight_bin", "entr
 
 @pytest.fixture(scope="module")
 def coma_checkpoint(tmp_path_factory):
-    return write_untrained_checkpoint(tmp_path_factory.mktemp("coma") / "checkpoint.pt", env="2u1o", overrides=["algo=coma"])
+    return write_untrained_checkpoint(tmp_path_factory.mktemp("coma") / "checkpoint.pt", env="2u1o",
+                                      overrides=["algo=coma"])
 
 
 def test_an_untrained_coma_checkpoint_reports_its_actor_and_critic(coma_checkpoint):
@@ -33,7 +34,8 @@ def test_an_untrained_coma_checkpoint_reports_its_actor_and_critic(coma_checkpoi
     for key in ("p_straight", "greedy_straight", "eps"):
         assert 0.0 <= r[key] <= 1.0, key
     assert r["p_straight"] == pytest.approx(1 / U, abs=0.05)
-    assert r["logit_spread"] > 0.0 and math.isfinite(r["logit_spread"])  # a fresh net's logits still vary with the state
+    # a fresh net's logits still vary with the state
+    assert r["logit_spread"] > 0.0 and math.isfinite(r["logit_spread"])
     assert len(r["q_profile"]) == U and abs(sum(r["q_profile"])) < 1e-4  # centred on its mean over bins
     assert all(math.isfinite(v) for v in r["q_profile"])
     # shared: the mean size of each agent's profile, at least that of their average

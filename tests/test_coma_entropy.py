@@ -10,7 +10,6 @@ import torch
 from code_torchrl.algorithms import ALGORITHMS
 from code_torchrl.errors import ConfigError
 from code_torchrl.train import Trainer
-
 from test_algorithms import make_cfg
 from test_loss_comparisons import U, coma_batch, make
 
@@ -30,7 +29,8 @@ def test_the_weight_rises_below_the_target_entropy_and_falls_above_it(weight, si
     loss, *_ = make("coma", entropy_coef=0.1, target_entropy_weight=weight)
     out = loss(coma_batch())
     entropy = float(out["policy_entropy"])
-    assert float(out["loss_alpha"].detach()) == pytest.approx(math.log(0.1) * (entropy - weight * math.log(U)), abs=1e-5)
+    assert float(out["loss_alpha"].detach()) == pytest.approx(math.log(0.1) * (entropy - weight * math.log(U)),
+                                                              abs=1e-5)
     out["loss_alpha"].backward()
     step = -float(loss.log_alpha.grad)  # the direction gradient descent moves log(alpha)
     assert math.copysign(1.0, step) == sign
@@ -72,7 +72,8 @@ def test_the_actor_loss_carries_the_entropy_bonus_at_the_current_weight():
 
 
 @pytest.mark.parametrize("kw, message", [
-    ({"entropy_coef": 0.1, "target_entropy_weight": 0.0}, "target_entropy_weight=0.0 is invalid; allowed: None or a float in (0, 1]"),
+    ({"entropy_coef": 0.1, "target_entropy_weight": 0.0},
+     "target_entropy_weight=0.0 is invalid; allowed: None or a float in (0, 1]"),
     ({"entropy_coef": 0.0, "target_entropy_weight": 0.5}, "entropy_coef=0.0 is invalid with a target entropy"),
 ])
 def test_the_loss_refuses_bad_settings(kw, message):
@@ -83,8 +84,10 @@ def test_the_loss_refuses_bad_settings(kw, message):
 @pytest.mark.parametrize("kw, message", [
     ({"target_entropy_weight": 1.5, "entropy_coef": 0.1},
      r"algo.target_entropy_weight=1.5 is invalid; allowed: null or a float in \(0, 1\]"),
-    ({"target_entropy_weight": 0.5}, r"algo.entropy_coef=0.0 is invalid; allowed: a float > 0 with algo.target_entropy_weight set"),
-    ({"target_entropy_weight": 0.5, "entropy_coef": 0.1, "alpha_lr": 0.0}, r"algo.alpha_lr=0.0 is invalid; allowed: > 0"),
+    ({"target_entropy_weight": 0.5},
+     r"algo.entropy_coef=0.0 is invalid; allowed: a float > 0 with algo.target_entropy_weight set"),
+    ({"target_entropy_weight": 0.5, "entropy_coef": 0.1, "alpha_lr": 0.0},
+     r"algo.alpha_lr=0.0 is invalid; allowed: > 0"),
 ])
 def test_the_config_refuses_bad_settings_in_one_line(kw, message):
     with pytest.raises(ConfigError, match=rf"^{message}"):
@@ -102,4 +105,5 @@ def test_alpha_steps_with_the_actor_on_its_own_optimiser_and_resumes(tmp_path):
     resumed = Trainer(make_cfg(tmp_path, *overrides, "train.resume=true"))
     second = resumed.run()
     steps = {int(s["step"]) for s in resumed.learner.optimizers["alpha"].state.values()}
-    assert steps == {second["gradient_steps"]["actor"]} and second["gradient_steps"]["actor"] > first["gradient_steps"]["actor"]
+    assert (steps == {second["gradient_steps"]["actor"]}
+            and second["gradient_steps"]["actor"] > first["gradient_steps"]["actor"])

@@ -11,9 +11,11 @@ SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "device_check.py"
 
 def test_every_part_runs_on_the_cpu_and_reports_one_json_line(tmp_path):
     proc = subprocess.run([sys.executable, str(SCRIPT), "--device", "cpu", "--batch", "8", "--steps", "3",
-                           "--updates", "1", "--episodes", "16"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+                           "--updates", "1", "--episodes", "16"],
+                          capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    parts = {row["part"]: row for row in map(json.loads, (line for line in proc.stdout.splitlines() if line.startswith("{")))}
+    parts = {row["part"]: row
+             for row in map(json.loads, (line for line in proc.stdout.splitlines() if line.startswith("{")))}
     assert list(parts) == ["machine", "check_env_specs", "env", "update", "training"]
     assert parts["env"]["env_step_per_s"] > 0 and parts["update"]["ms_per_update"] > 0
     assert parts["training"]["episodes"] == 16 and parts["training"]["shield_share"] is not None

@@ -73,7 +73,8 @@ def test_variants_and_overrides():
     assert project.steps == E2CoopSteps("closing", "members", "relative", "penalised", "constricted", "heading")
     assert project.name == "e2coop[project]"
     mixed = E2CoopPolicy(pso="adaptive")
-    assert mixed.steps.pso == "adaptive" and mixed.steps.field == "authors" and mixed.name == "e2coop[authors:pso=adaptive]"
+    assert (mixed.steps.pso == "adaptive" and mixed.steps.field == "authors"
+            and mixed.name == "e2coop[authors:pso=adaptive]")
     assert set(STEP_CHOICES) == {"trigger", "field", "arc", "cost", "pso", "init"}
 
 
@@ -101,7 +102,8 @@ def test_authors_trigger_intruder_ahead_within_start_distance_only():
     env.obs_pos = ahead.view(1, 1, 2)
     env.obs_vel = torch.zeros(1, 1, 2)  # a static intruder still triggers (distance test only)
     assert planner.avoiding()[0].tolist()[0] is True
-    env.obs_pos = (env.uav_pos[0, 0] - 30.0 * torch.tensor([math.cos(math.pi / 4), math.sin(math.pi / 4)])).view(1, 1, 2)
+    env.obs_pos = (env.uav_pos[0, 0]
+                   - 30.0 * torch.tensor([math.cos(math.pi / 4), math.sin(math.pi / 4)])).view(1, 1, 2)
     assert planner.avoiding()[0, 0].item() is False  # behind: passed
     # a swarm member 8 m away never triggers the authors' rule, but does trigger the closing one
     env.obs_pos = torch.tensor([[[290.0, 10.0]]])
@@ -187,7 +189,8 @@ def test_bench_runs_and_rejects_bad_variants(capsys):
     assert "| 0–4 | authors |" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="variant 'octave' is invalid; allowed: authors | project"):
         e2coop_authors.main(["--variants", "octave"])
-    with pytest.raises(SystemExit, match="option 'colision_weight' of 'project:colision_weight=0' is invalid; allowed: "):
+    with pytest.raises(SystemExit,
+                       match="option 'colision_weight' of 'project:colision_weight=0' is invalid; allowed: "):
         e2coop_authors.main(["--variants", "project:colision_weight=0"])
     with pytest.raises(SystemExit, match=r"speeds \[-2.0\] are invalid"):
         e2coop_authors.main(["--speeds", "-2"])
@@ -273,7 +276,8 @@ def test_authors_steps_hold_slow_and_avoid_as_the_script_does():
     env = ep.env
     ep.before_step()
     assert torch.allclose(env.uav_speed_scale, torch.full((1, 3), 0.5))
-    near = env.uav_pos[0, 2] + 60.0 * torch.tensor([1.0, 1.0]) / math.sqrt(2)  # within 50 + 10 + 10, ahead of UAV 2 only
+    # within 50 + 10 + 10, ahead of UAV 2 only
+    near = env.uav_pos[0, 2] + 60.0 * torch.tensor([1.0, 1.0]) / math.sqrt(2)
     env.obs_pos = near.view(1, 1, 2)
     ep.before_step()
     d = (env.uav_pos[0] - near).norm(dim=-1)

@@ -27,7 +27,8 @@ CASES = [
 
 
 def _pair(n, m, kwargs, B, seed=3):
-    return (SwarmAvoidanceEnv(n, m, batch_size=B, seed=seed, backend=backend, **kwargs) for backend in ("torch", "native"))
+    return (SwarmAvoidanceEnv(n, m, batch_size=B, seed=seed, backend=backend, **kwargs)
+            for backend in ("torch", "native"))
 
 
 @pytest.mark.usefixtures("native_toolchain")

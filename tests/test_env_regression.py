@@ -30,8 +30,10 @@ def assert_step_matches(nxt, want: StepResult, metrics: dict[str, torch.Tensor])
     torch.testing.assert_close(nxt["agents", "observation"], want.seen.observation, atol=ATOL, rtol=0)
     assert torch.equal(nxt["agents", "visible"], want.seen.visible)
     torch.testing.assert_close(nxt["state"], want.seen.state, atol=ATOL, rtol=0)
-    torch.testing.assert_close(nxt["agents", "individual_reward"].squeeze(-1), want.individual_reward, atol=ATOL, rtol=0)
-    torch.testing.assert_close(nxt["agents", "reward"], want.team_reward[:, None, None].expand(B, n, 1), atol=ATOL, rtol=0)
+    torch.testing.assert_close(nxt["agents", "individual_reward"].squeeze(-1), want.individual_reward,
+                               atol=ATOL, rtol=0)
+    torch.testing.assert_close(nxt["agents", "reward"], want.team_reward[:, None, None].expand(B, n, 1),
+                               atol=ATOL, rtol=0)
     assert torch.equal(nxt["terminated"].squeeze(-1), want.terminated)
     assert torch.equal(nxt["truncated"].squeeze(-1), want.truncated)
     assert torch.equal(nxt["done"].squeeze(-1), want.terminated | want.truncated)
@@ -131,7 +133,8 @@ def test_kernels_follow_the_rules_from_random_states(backend, n, m, options, rew
             action = torch.rand(*state.uav_heading.shape, 1, generator=g) * 2.4 - 1.2  # some outside [-1, 1]
             after, want, metrics = step_both(env, td, state, metrics, action)
             events += torch.stack([want.collision.sum(), (after.arrived & ~state.arrived).sum(),
-                                   (after.wp_index > state.wp_index).sum(), (want.terminated | want.truncated).sum(), want.success.sum()])
+                                   (after.wp_index > state.wp_index).sum(), (want.terminated | want.truncated).sum(),
+                                   want.success.sum()])
             state, td = after, env.step_mdp(td)
     # the states exercised the rules: collisions (where there is a pair), arrivals, passed waypoints, ends, successes
     assert (events[0] > 0) == (n + m > 1) and (events[2] > 0) == (W > 1) and bool((events[[1, 3, 4]] > 0).all()), events

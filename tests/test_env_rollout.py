@@ -12,8 +12,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
-from code_torchrl.envs import SwarmAvoidanceEnv
-from code_torchrl.envs import rollout
+from code_torchrl.envs import SwarmAvoidanceEnv, rollout
 from code_torchrl.envs.native import NativeKernel
 from code_torchrl.envs.rollout import DirectRollout
 

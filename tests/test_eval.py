@@ -60,7 +60,8 @@ def test_two_policies_write_json_and_markdown(tmp_path):
 
 
 def test_episodes_cut_by_the_horizon_count_as_timed_out(tmp_path):
-    row = run_evaluation(eval_cfg(tmp_path, "env=2u1o", "env.max_steps=3", "policies=[straight]", "episodes=4"))["results"]["straight"]
+    row = run_evaluation(eval_cfg(tmp_path, "env=2u1o", "env.max_steps=3", "policies=[straight]",
+                                  "episodes=4"))["results"]["straight"]
     assert row["timeout_rate"] == 1.0 and row["exit_rate"] == 0.0 and row["collision_rate"] == 0.0
     assert row["arrival_rate"] == 0.0  # nobody reaches a target in 3 steps
 
@@ -124,8 +125,9 @@ def test_out_dir_below_a_file_is_one_line_and_writes_nothing(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     (tmp_path / "file").write_text("x")
     bad = subprocess.run(
-        [sys.executable, "-m", "code_torchrl.evaluate", "env=2u1o", "policies=[straight]", "episodes=2", "progress=false",
-         f"out_dir={tmp_path / 'file' / 'sub'}"], capture_output=True, text=True, cwd=tmp_path, env=env)
+        [sys.executable, "-m", "code_torchrl.evaluate", "env=2u1o", "policies=[straight]", "episodes=2",
+         "progress=false", f"out_dir={tmp_path / 'file' / 'sub'}"],
+        capture_output=True, text=True, cwd=tmp_path, env=env)
     assert bad.returncode == 2
     lines = bad.stderr.strip().splitlines()
     assert len(lines) == 1 and "out_dir=" in lines[0] and "is a file, not a folder" in lines[0], bad.stderr
@@ -160,7 +162,8 @@ def test_trajectory_figure_has_units_a_legend_and_its_own_command_name(tmp_path)
     labels = [h.get_label() for h in legend_handles(3)]
     assert labels[:3] == ["UAV 1 (flown)", "UAV 2 (flown)", "UAV 3 (flown)"]
     assert {"obstacle (moved)", "target", "planned path"} <= set(labels)
-    scripts = tomllib.loads(Path(__file__).resolve().parents[1].joinpath("pyproject.toml").read_text())["project"]["scripts"]
+    scripts = tomllib.loads(
+        Path(__file__).resolve().parents[1].joinpath("pyproject.toml").read_text())["project"]["scripts"]
     assert scripts["code-figure"] == "code_torchrl.figures:main"
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     bad = subprocess.run([sys.executable, "-m", "code_torchrl.figures", "policies=[nope]", f"out_dir={tmp_path}"],

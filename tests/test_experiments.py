@@ -18,7 +18,8 @@ from omegaconf import OmegaConf
 import code_torchrl.train  # noqa: F401  (registers the structured configs)
 from code_torchrl.config import validate
 
-EXPERIMENTS = sorted(p.name.removesuffix(".yaml") for p in resources.files("code_torchrl.conf").joinpath("experiment").iterdir()
+EXPERIMENTS = sorted(p.name.removesuffix(".yaml")
+                     for p in resources.files("code_torchrl.conf").joinpath("experiment").iterdir()
                      if p.name.endswith(".yaml"))
 
 

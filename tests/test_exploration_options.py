@@ -99,7 +99,8 @@ def test_bad_values_are_refused_in_one_line(key, value, allowed):
 
 @pytest.mark.parametrize("algo", ["coma", "mappo", "ippo"])
 def test_learners_that_explore_by_their_policy_refuse_the_noise_options(algo):
-    with pytest.raises(ConfigError, match=rf"^exploration.agent_fraction=0.5 is invalid; allowed: 1.0 with algo={algo}"):
+    with pytest.raises(ConfigError,
+                       match=rf"^exploration.agent_fraction=0.5 is invalid; allowed: 1.0 with algo={algo}"):
         validate(make_cfg(".", f"algo={algo}", "exploration.agent_fraction=0.5"))
 
 

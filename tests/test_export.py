@@ -125,7 +125,8 @@ def test_export_shield_options(tmp_path):
     plain = write_untrained_checkpoint(tmp_path / "plain" / "checkpoint.pt", "2u1o")
     manifest = json.loads(export_checkpoint(plain, tmp_path / "b")["manifest"].read_text())
     assert not manifest["shield"] and not manifest["trained_with_shield"]
-    manifest = json.loads(export_checkpoint(plain, tmp_path / "c", shield=True, shield_buffer=0.5)["manifest"].read_text())
+    manifest = json.loads(export_checkpoint(plain, tmp_path / "c", shield=True,
+                                            shield_buffer=0.5)["manifest"].read_text())
     assert manifest["shield"] and manifest["shield_buffer"] == 0.5
     with pytest.raises(ValueError, match="shield_buffer=0.5 given without the shield"):
         export_checkpoint(plain, tmp_path / "d", shield_buffer=0.5)

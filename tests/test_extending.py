@@ -7,10 +7,10 @@ from pathlib import Path
 import pytest
 import torch
 from omegaconf import OmegaConf
-from test_train import make_cfg
 
 from code_torchrl.envs import REWARD_MODES, SwarmAvoidanceEnv, register_reward_mode
 from code_torchrl.train import train
+from test_train import make_cfg
 
 
 def compose_run(run_dir: Path, *overrides: str):

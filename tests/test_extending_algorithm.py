@@ -17,8 +17,15 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.objectives.utils import distance_loss
 
-from code_torchrl.algorithms import (ALGORITHMS, ExplorationConfig, Learner, OffPolicyConfig, TaskSpec, algo_config,
-                                     register_algorithm)
+from code_torchrl.algorithms import (
+    ALGORITHMS,
+    ExplorationConfig,
+    Learner,
+    OffPolicyConfig,
+    TaskSpec,
+    algo_config,
+    register_algorithm,
+)
 from code_torchrl.config import validate
 from code_torchrl.environment import make_env
 from code_torchrl.errors import check

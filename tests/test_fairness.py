@@ -15,12 +15,11 @@ from hydra import compose, initialize_config_module
 from omegaconf import OmegaConf
 from torch import nn
 
+from _bench import load_bench
 from code_torchrl.algorithms import ALGORITHMS, AlgoConfig, ExplorationConfig, TaskSpec, algo_config
 from code_torchrl.config import config_diff, register_configs
 from code_torchrl.environment import make_env
 from code_torchrl.models import FEATURES, BranchCritic, SetCritic, SetEncoder
-
-from _bench import load_bench
 
 register_configs()
 NAMES = sorted(ALGORITHMS)
@@ -70,7 +69,8 @@ def test_the_actor_and_every_critic_read_the_same_features(name, features, task)
         assert feature_config(critic.features) == expected, f"algo={name}: {type(critic).__name__}"
 
 
-SET_NAMES = [name for name in NAMES if {"actor_encoder", "critic_encoder"} <= {f.name for f in dataclasses.fields(ALGORITHMS[name])}]
+SET_NAMES = [name for name in NAMES
+             if {"actor_encoder", "critic_encoder"} <= {f.name for f in dataclasses.fields(ALGORITHMS[name])}]
 
 
 @pytest.mark.parametrize("name", SET_NAMES)

@@ -12,7 +12,6 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _checkpoints import write_untrained_checkpoint  # noqa: E402
-
 from code_torchrl.buffer import EpisodeReplayBuffer  # noqa: E402
 from code_torchrl.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
 from code_torchrl.losses.ops import replace_agent_actions  # noqa: E402
@@ -29,7 +28,8 @@ spec.loader.exec_module(gv)
 # ---------------------------------------------------------------- a problem with a known answer
 SIGMA = 0.5  # policy std
 STATES = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [-1.0, 2.0]], dtype=torch.float64)
-DELTAS = torch.tensor([1.0, -0.5, 0.3, 1.5], dtype=torch.float64)  # pi(s) - m(s): the mean action's distance from the best
+# pi(s) - m(s): the mean action's distance from the best
+DELTAS = torch.tensor([1.0, -0.5, 0.3, 1.5], dtype=torch.float64)
 THETA = torch.tensor([0.3, -0.2], dtype=torch.float64)
 
 
@@ -207,7 +207,8 @@ def test_bad_input_is_a_one_line_error(tmp_path, checkpoint):
     with pytest.raises(SystemExit, match=r"--samples=100000 is more than the \d+ \(step, UAV\) pairs"):
         gv.main([str(checkpoint), "--samples", "100000", "--episodes", "2"])
     coma = write_untrained_checkpoint(tmp_path / "coma" / "checkpoint.pt", env="2u1o", overrides=["algo=coma"])
-    with pytest.raises(SystemExit, match=r"algo 'coma' has a categorical actor .*allowed: code \| naive_default \| maddpg$"):
+    with pytest.raises(SystemExit,
+                       match=r"algo 'coma' has a categorical actor .*allowed: code \| naive_default \| maddpg$"):
         gv.main([str(coma)])
     vdn = write_untrained_checkpoint(tmp_path / "vdn" / "checkpoint.pt", env="2u1o", overrides=["algo=vdn"])
     with pytest.raises(SystemExit, match=r"algo 'vdn' has no centralised critic"):

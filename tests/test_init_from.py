@@ -35,9 +35,10 @@ def test_a_set_run_starts_another_swarm_from_the_networks_it_ended_with(tmp_path
 
 
 def test_a_flat_network_of_another_size_is_refused_in_one_line_before_anything_is_written(tmp_path, small_run):
-    with pytest.raises(ConfigError, match=r"^train.init_from=.* is invalid here: its networks \(algo.actor_encoder=set, "
-                                          r"algo.critic_encoder=set, 2U1O\) do not fit this run's; flat encoders fix the "
-                                          r"swarm size, algo.actor_encoder=set and algo.critic_encoder=set carry over$"):
+    with pytest.raises(ConfigError,
+                       match=r"^train.init_from=.* is invalid here: its networks \(algo.actor_encoder=set, "
+                             r"algo.critic_encoder=set, 2U1O\) do not fit this run's; flat encoders fix the "
+                             r"swarm size, algo.actor_encoder=set and algo.critic_encoder=set carry over$"):
         Trainer(make_cfg(tmp_path / "flat", "env=3u2o", f"train.init_from={small_run}"))
     assert not (tmp_path / "flat").exists() or not any((tmp_path / "flat").iterdir())
 
@@ -49,7 +50,8 @@ def test_another_algorithms_networks_are_refused(tmp_path, small_run):
 
 
 def test_a_missing_checkpoint_is_refused_in_one_line(tmp_path):
-    with pytest.raises(ConfigError, match=r"^train.init_from='nowhere.pt' is invalid; allowed: a code-train checkpoint"):
+    with pytest.raises(ConfigError,
+                       match=r"^train.init_from='nowhere.pt' is invalid; allowed: a code-train checkpoint"):
         Trainer(make_cfg(tmp_path, "train.init_from=nowhere.pt"))
 
 

@@ -76,7 +76,8 @@ def test_the_output_tolerance_separates_the_actors_of_one_checkpoint():
 
 def test_old_critic_names_map_onto_the_branch_base():
     old = {"v.members.0.state_branch.weight": 1, "v.members.0.obs_branch.weight": 2,
-           "v.members.0.action_branch.bias": 3, "w.obs_branch.weight": 4, "w.action_branch.weight": 5, "x.joint.weight": 6}
+           "v.members.0.action_branch.bias": 3, "w.obs_branch.weight": 4, "w.action_branch.weight": 5,
+           "x.joint.weight": 6}
     assert upgrade_central_critic_keys(old) == {
         "v.members.0.branches.0.weight": 1, "v.members.0.branches.1.weight": 2, "v.members.0.branches.2.bias": 3,
         "w.branches.0.weight": 4, "w.branches.1.weight": 5, "x.joint.weight": 6}

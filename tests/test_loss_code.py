@@ -83,11 +83,11 @@ def reference_baseline(critic, state, joint_obs, action, samples, vector=False):
             others = [j for j in range(n) if j != i] or [None]
             values = []
             for c, j in enumerate(others):
-                for l in range(smp.shape[-2]):
+                for k in range(smp.shape[-2]):
                     a, m = act.clone(), act.new_ones(act.shape[:-1])
                     if j is not None:
                         a[..., j, :], m[..., j] = 0.0, 0.0
-                    a[..., i, :] = smp[..., i, c, l, :]
+                    a[..., i, :] = smp[..., i, c, k, :]
                     values.append(critic(state, joint_obs, a if vector else a[..., 0], m).squeeze(-1))
             b[..., i] = torch.stack(values).mean(0)
     return b
@@ -222,7 +222,8 @@ def test_padding_has_no_influence(update):
             continue
         x = noisy[key]
         m = mask.reshape(E, T, *([1] * (x.ndim - 2))).expand_as(x)
-        noisy[key] = torch.where(m, x, torch.full_like(x, float("nan")) if key == "state" else x.new_empty(x.shape).normal_(0, 50))
+        noisy[key] = torch.where(m, x, torch.full_like(x, float("nan")) if key == "state"
+                                 else x.new_empty(x.shape).normal_(0, 50))
     # the terminal step of a padded row may also be flagged done/terminated after its end
     noisy["next", "terminated"] = noisy["next", "terminated"] | ~mask[..., None]
     torch.manual_seed(3)
@@ -266,7 +267,8 @@ def test_soft_update_moves_only_the_target_critic():
     updater = SoftUpdate(loss, tau=0.01)
     assert not hasattr(loss, "target_actor_network_params") or all(
         t.data_ptr() == p.data_ptr()
-        for t, p in zip(loss.target_actor_network_params.values(True, True), loss.actor_network_params.values(True, True))
+        for t, p in zip(loss.target_actor_network_params.values(True, True),
+                        loss.actor_network_params.values(True, True))
     )
     online = loss.value_network_params
     with torch.no_grad():
@@ -291,7 +293,8 @@ def test_single_agent():
     batch = loss.episode_batch(td).compact()
     assert samples.shape == (batch.mask.numel(), 1, 1, K)
     b = loss.compute_baseline(batch.state, batch.joint_observation(), batch.action, samples)
-    torch.testing.assert_close(b, reference_baseline(critic, batch.state, batch.joint_observation(), batch.action, samples))
+    torch.testing.assert_close(b, reference_baseline(critic, batch.state, batch.joint_observation(), batch.action,
+                                                     samples))
     torch.testing.assert_close(out["baseline"], masked_mean(b, batch.mask))
 
 

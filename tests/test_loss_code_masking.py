@@ -288,7 +288,8 @@ def test_masked_shift_of_a_hand_made_critic():
     report = masked_shift(loss, td, num_samples=3, action_sampler=lambda shape, device, dtype: torch.full(shape, 0.5))
     assert report.steps == 20 and report.num_samples == 3
     q = (c * a + w).sum(-1)
-    assert report.q_mean == pytest.approx(float(q.mean())) and report.q_std == pytest.approx(float(q.std(unbiased=False)))
+    assert (report.q_mean == pytest.approx(float(q.mean()))
+            and report.q_std == pytest.approx(float(q.std(unbiased=False))))
     move = c * a + w  # [N, j]
     assert report.shift == pytest.approx(move.abs().mean(0).tolist())
     assert report.shift_mean == pytest.approx((-move).mean(0).tolist())

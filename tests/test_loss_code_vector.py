@@ -23,8 +23,20 @@ from code_torchrl.losses import (
     uniform_action_sampler,
 )
 from code_torchrl.models import AgentCritic, CentralCritic, GRUActor, ShapleyCritic
-from test_loss_code import (E, LENGTHS, OBS, OUT_KEYS, S, T, V, RecordingSampler, make_batch, make_loss, reference_baseline,
-                            reference_losses)
+from test_loss_code import (
+    LENGTHS,
+    OBS,
+    OUT_KEYS,
+    E,
+    RecordingSampler,
+    S,
+    T,
+    V,
+    make_batch,
+    make_loss,
+    reference_baseline,
+    reference_losses,
+)
 
 D2 = 2
 K = 4
@@ -104,7 +116,8 @@ def test_critic_action_branch_layout():
 
 def test_actor_writes_d_components():
     actor = GRUActor(OBS, 3, action_dim=D2)
-    td = TensorDict({("agents", "observation"): torch.randn(5, 3, *OBS), "is_init": torch.ones(5, 1, dtype=torch.bool)}, [5])
+    td = TensorDict({("agents", "observation"): torch.randn(5, 3, *OBS),
+                     "is_init": torch.ones(5, 1, dtype=torch.bool)}, [5])
     loc = actor(td)["agents", "loc"]
     assert loc.shape == (5, 3, D2) and loc.abs().max() <= 1
     assert actor.forward_sequence(torch.randn(2, T, 3, *OBS)).shape == (2, T, 3, D2)
@@ -200,7 +213,8 @@ def test_set_keys_renamed_keys_are_honoured_vector():
     td2 = TensorDict({
         ("robots", "obs"): td["agents", "observation"], ("robots", "force"): td["agents", "action"],
         "valid": td["collector", "mask"], "first": td["is_init"],
-        ("next", "robots", "obs"): td["next", "agents", "observation"], ("next", "robots", "rew"): td["next", "agents", "reward"],
+        ("next", "robots", "obs"): td["next", "agents", "observation"],
+        ("next", "robots", "rew"): td["next", "agents", "reward"],
         ("next", "term"): td["next", "terminated"], ("next", "finished"): td["next", "done"],
     }, batch_size=[E, T])
     torch.manual_seed(5)

@@ -13,8 +13,8 @@ from tensordict import TensorDict
 from torchrl.objectives import HardUpdate, SoftUpdate
 
 from code_torchrl.losses import (
-    ComaLoss,
     CoDeLoss,
+    ComaLoss,
     IQLLoss,
     MADDPGLoss,
     ShapleyLoss,
@@ -35,7 +35,7 @@ from code_torchrl.models import (
     ShapleyCritic,
     heading_bins,
 )
-from test_loss_code import E, LENGTHS, OBS, S, T, V, make_batch
+from test_loss_code import LENGTHS, OBS, E, S, T, V, make_batch
 
 N = 3
 D = V * 8
@@ -102,7 +102,8 @@ def test_td_lambda_targets_match_a_plain_backward_loop():
     r = torch.randn(E, T)
     v = torch.randn(E, T, 2)
     mask = torch.arange(T)[None] < torch.tensor(LENGTHS)[:, None]
-    term = (torch.arange(T)[None] == torch.tensor(LENGTHS)[:, None] - 1) & torch.tensor([True, False, True, True])[:, None]
+    term = ((torch.arange(T)[None] == torch.tensor(LENGTHS)[:, None] - 1)
+            & torch.tensor([True, False, True, True])[:, None])
     lam = 0.8
     out = td_lambda_targets(r, term, mask, v, GAMMA, lam)
     ref = torch.zeros(E, T, 2)
@@ -381,7 +382,8 @@ def test_coma_baseline_is_the_policy_weighted_sum_over_bins():
 def test_coma_counterfactual_baseline_formula():
     probs = torch.softmax(torch.randn(4, N, U), -1)
     q = torch.randn(4, N, U)
-    ref = torch.stack([torch.stack([sum(probs[b, i, k] * q[b, i, k] for k in range(U)) for i in range(N)]) for b in range(4)])
+    ref = torch.stack([torch.stack([sum(probs[b, i, k] * q[b, i, k] for k in range(U)) for i in range(N)])
+                       for b in range(4)])
     torch.testing.assert_close(ComaLoss.counterfactual_baseline(probs, q), ref)
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.objectives import ValueEstimators
 
@@ -19,7 +18,8 @@ def test_per_agent_terminated_gives_the_same_loss_as_the_team_one():
     loss, _, _ = make_loss(n=3, actor_update="dpg")
     td = make_batch(n=3)
     per_agent = td.clone()
-    per_agent["next", "agents", "terminated"] = td["next", "terminated"].unsqueeze(-2).expand(*td.batch_size, 3, 1).clone()
+    per_agent["next", "agents", "terminated"] = (td["next", "terminated"].unsqueeze(-2)
+                                                 .expand(*td.batch_size, 3, 1).clone())
     del per_agent["next", "terminated"]
     loss.set_keys(terminated=("agents", "terminated"))
     torch.manual_seed(0)
@@ -113,7 +113,8 @@ def test_td_lambda_estimator_sets_lambda_returns_and_others_say_why_not():
     assert loss.make_value_estimator(ValueEstimators.TD0).lambda_return == 0.0
     with pytest.raises(ValueError, match="lmbda=1.5 is invalid"):
         loss.make_value_estimator(ValueEstimators.TDLambda, lmbda=1.5)
-    with pytest.raises(NotImplementedError, match="allowed: ValueEstimators.TD0 .* Why: the TD target needs the next joint action"):
+    with pytest.raises(NotImplementedError,
+                       match="allowed: ValueEstimators.TD0 .* Why: the TD target needs the next joint action"):
         loss.make_value_estimator(ValueEstimators.GAE)
     with pytest.raises(NotImplementedError, match="Why"):
         VDNLoss(GRUActor(OBS, 3), AgentCritic(3, V * 8), n_agents=3).make_value_estimator(ValueEstimators.TDLambda)
@@ -129,7 +130,8 @@ def test_iql_can_learn_from_each_agents_own_reward():
     td = make_batch(n=3)
     shifted = td.clone()
     shift = torch.tensor([0.0, 1.0, -1.0]).reshape(1, 1, 3, 1)  # the team reward (mean) stays the same
-    shifted["next", "agents", "reward"] = td["next", "agents", "reward"] + shift * td["collector", "mask"][..., None, None]
+    shifted["next", "agents", "reward"] = (td["next", "agents", "reward"]
+                                           + shift * td["collector", "mask"][..., None, None])
     team, own = iql(), iql(agent_rewards=True)
     assert torch.equal(team(td)["loss_value"], team(shifted)["loss_value"])  # the default averages
     torch.testing.assert_close(own(td)["loss_value"], team(td)["loss_value"])  # equal rewards: the same targets

@@ -6,8 +6,8 @@ import argparse
 import pytest
 import torch
 
-from code_torchrl.algorithms import ALGORITHMS
 from _bench import load_bench
+from code_torchrl.algorithms import ALGORITHMS
 
 bench = load_bench("loss_step")
 

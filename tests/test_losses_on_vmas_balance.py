@@ -23,13 +23,15 @@ N_AGENTS, ENVS, STEPS = 3, 8, 16
 @pytest.mark.parametrize("algo", ["code", "maddpg", "vdn"])
 def test_loss_trains_on_vmas_through_torchrl_modules(algo):
     torch.manual_seed(0)
-    env = VmasEnv("balance", num_envs=ENVS, n_agents=N_AGENTS, continuous_actions=True, max_steps=STEPS, device="cpu", seed=0)
+    env = VmasEnv("balance", num_envs=ENVS, n_agents=N_AGENTS, continuous_actions=True, max_steps=STEPS,
+                  device="cpu", seed=0)
     obs_dim = env.observation_spec["agents", "observation"].shape[-1]
     act_spec = env.full_action_spec["agents", "action"]
     act_dim = act_spec.shape[-1]
     low, high = float(act_spec.space.low.min()), float(act_spec.space.high.max())
     actor = TensorDictSequential(
-        TensorDictModule(MultiAgentMLP(obs_dim, act_dim, N_AGENTS, centralized=False, share_params=True, depth=1, num_cells=32),
+        TensorDictModule(MultiAgentMLP(obs_dim, act_dim, N_AGENTS, centralized=False, share_params=True, depth=1,
+                                       num_cells=32),
                          in_keys=[("agents", "observation")], out_keys=[("agents", "param")]),
         TanhModule(in_keys=[("agents", "param")], out_keys=[("agents", "action")], low=low, high=high),
     )
@@ -37,10 +39,12 @@ def test_loss_trains_on_vmas_through_torchrl_modules(algo):
                                                                 sigma_init=0.5, sigma_end=0.5))
     centralized = algo != "vdn"
     width = obs_dim + act_dim + (1 if centralized else 0)  # what the loss hands a TensorDictModule critic
-    critic = TensorDictModule(MultiAgentMLP(width, 1, N_AGENTS, centralized=centralized, share_params=True, depth=1, num_cells=32),
+    critic = TensorDictModule(MultiAgentMLP(width, 1, N_AGENTS, centralized=centralized, share_params=True, depth=1,
+                                            num_cells=32),
                               in_keys=["critic_in"], out_keys=["q"])
     if algo == "code":
-        loss = CoDeLoss(actor, critic, n_agents=N_AGENTS, use_state=False, num_samples=2, action_low=low, action_high=high)
+        loss = CoDeLoss(actor, critic, n_agents=N_AGENTS, use_state=False, num_samples=2, action_low=low,
+                        action_high=high)
     elif algo == "maddpg":
         loss = MADDPGLoss(actor, critic, n_agents=N_AGENTS, use_state=False)
     else:

@@ -4,10 +4,10 @@ from __future__ import annotations
 import math
 
 import pytest
-from _bench import load_bench
-from _checkpoints import write_untrained_checkpoint
 from hydra import compose, initialize_config_module
 
+from _bench import load_bench
+from _checkpoints import write_untrained_checkpoint
 from code_torchrl.config import register_configs
 from code_torchrl.train import Trainer
 

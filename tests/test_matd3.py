@@ -27,7 +27,8 @@ def _learner(delay: int):
     return cfg.build(TaskSpec(n_agents=3, obs_shape=OBS, state_dim=S), ExplorationConfig())
 
 
-@pytest.mark.parametrize("steps_before, actor_steps", [(0, [False, True, False, True]), (1, [True, False, True, False])])
+@pytest.mark.parametrize("steps_before, actor_steps",
+                         [(0, [False, True, False, True]), (1, [True, False, True, False])])
 def test_actor_and_targets_step_on_every_second_critic_step(steps_before, actor_steps):
     learner = _learner(2)
     batch = make_batch()

@@ -48,7 +48,8 @@ def test_categorical_actor_and_exploration_write_bin_centres():
     torch.testing.assert_close(greedy["agents", "action_index"], greedy["agents", "logits"].argmax(-1, keepdim=True))
     assert float(greedy["epsilon"].abs().sum()) == 0
     # the evaluation policy of a categorical actor is greedy even under RANDOM
-    torch.testing.assert_close(make_policy(actor)(td.clone())["agents", "action_index"], greedy["agents", "action_index"])
+    torch.testing.assert_close(make_policy(actor)(td.clone())["agents", "action_index"],
+                               greedy["agents", "action_index"])
     expl.step(10)
     assert abs(float(expl.eps) - 0.01) < 1e-6
 

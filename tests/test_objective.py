@@ -10,8 +10,8 @@ from code_torchrl.checkpoint import load_checkpoint, save_checkpoint
 from code_torchrl.environment import make_env
 from code_torchrl.envs import SwarmAvoidanceEnv
 from code_torchrl.models import CriticEnsemble
-from code_torchrl.trained_actor import load_actor
 from code_torchrl.train import train
+from code_torchrl.trained_actor import load_actor
 from test_train import make_cfg
 
 
@@ -24,7 +24,8 @@ def test_mission_objective_is_the_default_and_the_paper_is_one_override():
     mission, paper = _compose().env, _compose("objective=paper").env
     assert (mission.timeout, mission.absorbing_success, mission.observe_time) == ("terminate", True, True)
     assert mission.r_energy > 0
-    assert (paper.timeout, paper.absorbing_success, paper.observe_time, paper.r_energy) == ("truncate", False, False, 0.0)
+    assert ((paper.timeout, paper.absorbing_success, paper.observe_time, paper.r_energy)
+            == ("truncate", False, False, 0.0))
     cls = SwarmAvoidanceEnv()
     assert (cls.timeout, cls.absorbing_success, cls.observe_time, cls.r_energy) == ("truncate", False, False, 0.0)
 

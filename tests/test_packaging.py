@@ -49,7 +49,8 @@ _COPY_IGNORE = shutil.ignore_patterns(
 
 
 def _clean_env() -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k not in {"PYTHONPATH", "PYTHONHOME", "PYTHONWARNINGS", "PYTHONSTARTUP"}}
+    env = {k: v for k, v in os.environ.items()
+           if k not in {"PYTHONPATH", "PYTHONHOME", "PYTHONWARNINGS", "PYTHONSTARTUP"}}
     env["PYTHONDONTWRITEBYTECODE"] = "1"
     env["PIP_DISABLE_PIP_VERSION_CHECK"] = "1"
     return env
@@ -59,7 +60,8 @@ def _run(cmd: list[str], cwd: Path, **kw) -> subprocess.CompletedProcess:
     proc = subprocess.run(cmd, cwd=cwd, env=_clean_env(), capture_output=True, text=True, **kw)
     shown = " ".join(cmd)
     shown = shown if len(shown) <= 200 else shown[:200] + " ..."
-    assert proc.returncode == 0, f"`{shown}` exited {proc.returncode}\nstdout:\n{proc.stdout[-4000:]}\nstderr:\n{proc.stderr[-4000:]}"
+    assert proc.returncode == 0, (f"`{shown}` exited {proc.returncode}\n"
+                                  f"stdout:\n{proc.stdout[-4000:]}\nstderr:\n{proc.stderr[-4000:]}")
     return proc
 
 
@@ -117,7 +119,8 @@ def test_wheel_installs_and_imports_outside_repo(wheel: Path, tmp_path: Path):
     deps = dict.fromkeys([sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]])
     (tsite / "zz_deps_from_test_runner.pth").write_text("".join(f"{p}\n" for p in deps))
 
-    _run([sys.executable, "-m", "pip", "--python", str(tpy), "install", "--no-deps", "--no-index", str(wheel)], cwd=tmp_path)
+    _run([sys.executable, "-m", "pip", "--python", str(tpy), "install", "--no-deps", "--no-index", str(wheel)],
+         cwd=tmp_path)
     assert (target / ("Scripts" if os.name == "nt" else "bin") / "code-train").exists() or os.name == "nt"
 
     check = textwrap.dedent(

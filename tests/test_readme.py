@@ -22,7 +22,8 @@ def test_runs_page_names_the_multirun_folders_and_their_hash():
 
 def test_every_checkpoint_the_evaluation_page_evaluates_is_made_by_a_command_before_it():
     lines = EVALUATION.splitlines()
-    evaluated = [i for i, line in enumerate(lines) if "code-eval" in line and "runs/3u2o-ave/code/seed0/checkpoint.pt" in line]
+    evaluated = [i for i, line in enumerate(lines)
+                 if "code-eval" in line and "runs/3u2o-ave/code/seed0/checkpoint.pt" in line]
     assert evaluated
     for i in evaluated:
         assert any("code-train +preset=3u2o" in earlier for earlier in lines[:i]), lines[i]

@@ -131,7 +131,8 @@ def test_one_seed_shows_its_value_and_pooled_configs_are_named(sweep, tmp_path, 
     capsys.readouterr()
     text = report(root, tmp_path / "two", last=100, window=4)
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["code-report: warning: 2U1O r_ave code[dpg] pools 2 runs whose configs differ in algo.actor_lr (0.0005 | 0.001)"]
+    assert err == ["code-report: warning: 2U1O r_ave code[dpg] pools 2 runs whose configs differ "
+                   "in algo.actor_lr (0.0005 | 0.001)"]
     assert "pools 2 runs whose configs differ in algo.actor_lr" in text
 
 

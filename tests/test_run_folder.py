@@ -29,7 +29,8 @@ def code_train(cwd: Path, *args: str) -> subprocess.CompletedProcess:
 
 def snapshot(folder: Path) -> dict[str, tuple[int, bytes]]:
     """Every file below ``folder`` with its modification time and content."""
-    return {str(p.relative_to(folder)): (p.stat().st_mtime_ns, p.read_bytes()) for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {str(p.relative_to(folder)): (p.stat().st_mtime_ns, p.read_bytes())
+            for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def one_error_line(proc: subprocess.CompletedProcess) -> str:
@@ -95,7 +96,8 @@ def test_resume_with_another_config_is_refused_before_any_write(finished_run, tm
 
 def test_rejected_overwrite_moves_nothing(finished_run, tmp_path):
     before = snapshot(finished_run)
-    line = one_error_line(code_train(tmp_path, *TINY, "train.overwrite=true", "env.n_uavs=0", f"hydra.run.dir={finished_run}"))
+    line = one_error_line(code_train(tmp_path, *TINY, "train.overwrite=true", "env.n_uavs=0",
+                                     f"hydra.run.dir={finished_run}"))
     assert "n_uavs=0 is invalid" in line
     assert snapshot(finished_run) == before and not list(finished_run.glob("previous-*"))
 
@@ -120,9 +122,8 @@ def test_rejected_command_leaves_no_folder(tmp_path, bad):
 def test_kill_between_buffer_and_checkpoint_never_feeds_the_newer_buffer(tmp_path, monkeypatch):
     """The buffer of episode 16 is written, the kill comes before its checkpoint: the resumed run
     continues from the checkpoint of episode 8 with the buffer of episode 8, and cleans up."""
-    from test_train import make_cfg
-
     import code_torchrl.train as train_mod
+    from test_train import make_cfg
 
     run = tmp_path / "run"
     real_save = train_mod.save_checkpoint

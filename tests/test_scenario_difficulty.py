@@ -27,7 +27,9 @@ def test_presets_match_the_training_config(name):
 
 
 def test_unknown_scenario_names_the_allowed_forms():
-    with pytest.raises(SystemExit, match="scenario '9u9' is invalid; allowed: NxM .* or a preset \\(2u1o, 3u2o, 5u3o, 8u4o, 16u8o\\)"):
+    with pytest.raises(SystemExit,
+                       match="scenario '9u9' is invalid; allowed: NxM .* "
+                             "or a preset \\(2u1o, 3u2o, 5u3o, 8u4o, 16u8o\\)"):
         difficulty.scenario_kwargs("9u9")
 
 

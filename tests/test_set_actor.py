@@ -100,7 +100,8 @@ def test_parameters_do_not_depend_on_the_swarm():
     def actor(n: int, m: int, encoder: str) -> GRUActor:
         cfg = ALGORITHMS["code"](actor_encoder=encoder)
         cfg.check()
-        return cfg.actor_and_exploration(TaskSpec(n_agents=n, obs_shape=(n + m, 4, 2), state_dim=0), ExplorationConfig())[0]
+        return cfg.actor_and_exploration(TaskSpec(n_agents=n, obs_shape=(n + m, 4, 2), state_dim=0),
+                                         ExplorationConfig())[0]
 
     small, large = actor(2, 1, "set"), actor(8, 4, "set")
     assert isinstance(small.features, SetEncoder)
@@ -108,7 +109,8 @@ def test_parameters_do_not_depend_on_the_swarm():
     assert shapes == {k: v.shape for k, v in large.state_dict().items()}
     assert sum(p.numel() for p in small.parameters()) == sum(p.numel() for p in large.parameters())
     large.load_state_dict(small.state_dict())  # 2U1O weights fly 8U4O
-    assert sum(p.numel() for p in actor(2, 1, "flat").parameters()) != sum(p.numel() for p in actor(8, 4, "flat").parameters())
+    assert (sum(p.numel() for p in actor(2, 1, "flat").parameters())
+            != sum(p.numel() for p in actor(8, 4, "flat").parameters()))
 
 
 def test_for_swarm_shares_the_weights_and_refuses_a_flat_actor():
@@ -130,7 +132,8 @@ def test_for_swarm_shares_the_weights_and_refuses_a_flat_actor():
 def test_bad_settings_are_one_line_errors():
     with pytest.raises(ConfigError, match=r"^algo.actor_encoder='deep' is invalid; allowed: flat \| set$"):
         ALGORITHMS["maddpg"](actor_encoder="deep").check()
-    with pytest.raises(ConfigError, match=r"^algo.actor_features='raw' is invalid; allowed: ego with algo.actor_encoder=set"):
+    with pytest.raises(ConfigError,
+                       match=r"^algo.actor_features='raw' is invalid; allowed: ego with algo.actor_encoder=set"):
         ALGORITHMS["code"](actor_encoder="set", actor_features="raw").check()
     with pytest.raises(ValueError, match="encoder='stack' is invalid; allowed: flat | set"):
         ActorSpec((5, 4, 2), 3, encoder="stack")
@@ -150,7 +153,8 @@ def test_checkpoint_round_trip_and_old_specs_load_flat(tmp_path):
     manifest = json.loads(export_checkpoint(ckpt, tmp_path / "exported")["manifest"].read_text())
     assert manifest["actor_encoder"] == "set" and manifest["n_uavs"] == 3 and manifest["observation_shape"] == [5, 4, 2]
     bigger, _ = load_actor(ckpt, swarm=(5, 3))
-    assert bigger.n_agents == 5 and torch.equal(bigger.state_dict()["net.gru.weight_hh_l0"], saved["net.gru.weight_hh_l0"])
+    assert (bigger.n_agents == 5
+            and torch.equal(bigger.state_dict()["net.gru.weight_hh_l0"], saved["net.gru.weight_hh_l0"]))
 
     # a checkpoint saved before the option: no encoder in its spec, no actor_encoder in its config
     old = write_untrained_checkpoint(tmp_path / "old" / "checkpoint.pt", "3u2o")
@@ -183,7 +187,8 @@ def test_a_3u2o_set_actor_flies_5u3o_through_code_eval(tmp_path):
         assert row["episodes"] == 2 and row["policy_calls"] > 0 and 0.0 <= row["success_rate"] <= 1.0
     # a flat actor keeps the clear refusal
     flat = write_untrained_checkpoint(tmp_path / "flat" / "checkpoint.pt", "3u2o")
-    with pytest.raises(EvalError, match=r"trained on 3U2O .* flat actor's weights fix the swarm size.*actor_encoder=set"):
+    with pytest.raises(EvalError,
+                       match=r"trained on 3U2O .* flat actor's weights fix the swarm size.*actor_encoder=set"):
         run_evaluation(_eval_cfg(tmp_path / "eval2", "env=5u3o", f"policies=[{flat}]", "episodes=2"))
 
 
@@ -208,4 +213,5 @@ def test_the_default_flat_actor_draws_what_it_drew_before(name):
     if name == "code":
         torch.manual_seed(0)
         learner = cfg.build(task, ExplorationConfig())
-        assert (state_digest(learner.state_dict()["loss"]), torch.rand(1).item()) == (CODE_LEARNER_DIGEST, CODE_LEARNER_NEXT_DRAW)
+        assert ((state_digest(learner.state_dict()["loss"]), torch.rand(1).item())
+                == (CODE_LEARNER_DIGEST, CODE_LEARNER_NEXT_DRAW))

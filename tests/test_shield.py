@@ -24,7 +24,8 @@ def _shielded(env: SwarmAvoidanceEnv, state, action: torch.Tensor, buffer: float
     shield = OneStepShield(env.rules, env.n_uavs, env.n_obstacles, buffer=buffer)
     td = TensorDict({("agents", "observation"): env.rules.observe(state).observation,
                      ("agents", "action"): action.unsqueeze(-1).clone()}, batch_size=action.shape[:1])
-    margin = shield.margins(td["agents", "observation"], torch.cat([action.unsqueeze(-1), shield.turns.expand(*action.shape, -1)], -1))
+    margin = shield.margins(td["agents", "observation"],
+                            torch.cat([action.unsqueeze(-1), shield.turns.expand(*action.shape, -1)], -1))
     return shield(td)["agents", "action"][..., 0], margin, shield
 
 

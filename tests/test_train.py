@@ -109,7 +109,8 @@ def test_frames_timers_and_final_test_metrics_in_the_hparams(tmp_path):
     assert [step for step, _ in frames] == [8, 16] and frames[-1][1] == sum(steps) == summary["total_frames"]
     for timer in ("collection_s", "update_s", "evaluation_s"):
         values = [value for _, value in tb_scalars(tmp_path, f"time/{timer}")]
-        assert values == sorted(values) and summary["time_s"][timer] >= values[-1] - 1e-4 and values[0] >= 0  # float32 events
+        assert (values == sorted(values) and summary["time_s"][timer] >= values[-1] - 1e-4  # float32 events
+                and values[0] >= 0)
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     session = EventAccumulator(str(tmp_path / "tensorboard" / "hparams-16"))
@@ -139,7 +140,8 @@ def test_stop_at_success_ends_the_run_at_the_first_validation_that_reaches_it(tm
     assert load_checkpoint(tmp_path / "checkpoint.pt")["counters"]["episodes"] == 16
     assert [step for step, _ in tb_scalars(tmp_path, "eval/success_rate")] == [8, 16]
     assert train(make_cfg(tmp_path, *args)) == summary  # a rerun finds it finished (also at a lower level)
-    assert train(make_cfg(tmp_path, "train.eval_every=8", "train.checkpoint_every=8", "train.stop_at_success=0.5")) == summary
+    assert train(make_cfg(tmp_path, "train.eval_every=8", "train.checkpoint_every=8",
+                          "train.stop_at_success=0.5")) == summary
     longer = train(make_cfg(tmp_path, "train.eval_every=8", "train.checkpoint_every=8", "train.resume=true"))
     assert longer["episodes"] == 48 and "stopped_at_success" not in longer  # without the stop it goes on
 
@@ -149,7 +151,8 @@ def test_csv_logger_writes_the_same_scalars(tmp_path):
     scalars = tmp_path / "csv" / "scalars"
     rows = (scalars / "train" / "episode_reward.csv").read_text().splitlines()
     assert [int(row.split(",")[0]) for row in rows] == list(range(16))
-    assert (scalars / "counters" / "total_frames.csv").read_text().splitlines()[-1] == f"16,{float(summary['total_frames'])}"
+    assert ((scalars / "counters" / "total_frames.csv").read_text().splitlines()[-1]
+            == f"16,{float(summary['total_frames'])}")
     assert (scalars / "eval" / "success_rate.csv").is_file() and not (tmp_path / "tensorboard").exists()
 
 
@@ -183,7 +186,8 @@ def test_same_seed_same_learning_curve(tmp_path):
         ("algo.actor_update=sgd", "algo.actor_update='sgd' is invalid"),
         ("env.d_obs=-1", "d_obs=-1.0 is invalid"),
         ("algo.gamma=1.5", "algo.gamma=1.5 is invalid"),
-        ("algo=vdn algo.n_bins=5", "algo.n_bins is not an option of algo=vdn; its options: action_penalty, actor_features"),
+        ("algo=vdn algo.n_bins=5",
+         "algo.n_bins is not an option of algo=vdn; its options: action_penalty, actor_features"),
         ("train.foo=1", "Could not override 'train.foo'. Key 'foo' not in 'TrainConfig'"),
         ("logger=wandb", "logger='wandb' is invalid; allowed: tensorboard | csv"),
         ("train.stop_at_success=1.5", "train.stop_at_success=1.5 is invalid; allowed: a success rate in [0, 1]"),
@@ -193,7 +197,8 @@ def test_same_seed_same_learning_curve(tmp_path):
 )
 def test_bad_values_fail_in_one_line_before_work(tmp_path, override, message):
     proc = subprocess.run(
-        [sys.executable, "-m", "code_torchrl.train", *override.split(), f"hydra.run.dir={tmp_path}", "train.progress=false"],
+        [sys.executable, "-m", "code_torchrl.train", *override.split(), f"hydra.run.dir={tmp_path}",
+         "train.progress=false"],
         capture_output=True, text=True, timeout=120, cwd=tmp_path,
     )
     assert proc.returncode == 2, proc.stderr

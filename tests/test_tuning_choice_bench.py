@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 import yaml
-from _bench import load_bench
 from hydra import compose, initialize_config_dir
 
 import code_torchrl.conf as shipped
+from _bench import load_bench
 from code_torchrl.config import register_configs
 
 bench = load_bench("tuning_choice")
@@ -58,7 +58,8 @@ def test_the_choice_is_written_as_a_tuning_hydra_composes(tmp_path, capsys):
     conf = tmp_path / "conf"
     bench.main([str(tmp_path), "--write-tuning", str(conf)])
     assert sorted(p.name for p in conf.rglob("*.yaml")) == ["searched.yaml", "searched_vdn.yaml"]  # code stays shared
-    assert yaml.safe_load((conf / "tuning_keys" / "searched_vdn.yaml").read_text()) == {"actor_lr": 1e-3, "critic_lr": 2e-3}
+    assert (yaml.safe_load((conf / "tuning_keys" / "searched_vdn.yaml").read_text())
+            == {"actor_lr": 1e-3, "critic_lr": 2e-3})
     # written into a copy of the shipped configs, the choice replaces the shipped one whole
     tree = tmp_path / "tree"
     shutil.copytree(Path(shipped.__file__).parent, tree)
@@ -69,7 +70,8 @@ def test_the_choice_is_written_as_a_tuning_hydra_composes(tmp_path, capsys):
     with initialize_config_dir(config_dir=str(tree), version_base="1.3"):
         vdn = compose("config", overrides=["algo=vdn", "tuning=searched"])
         code = compose("config", overrides=["algo=code", "tuning=searched"])
-    assert (vdn.algo.actor_lr, vdn.algo.critic_lr) == (1e-3, 2e-3) and (code.algo.actor_lr, code.algo.critic_lr) == (5e-4, 1e-3)
+    assert ((vdn.algo.actor_lr, vdn.algo.critic_lr) == (1e-3, 2e-3)
+            and (code.algo.actor_lr, code.algo.critic_lr) == (5e-4, 1e-3))
 
 
 def test_an_empty_folder_is_one_line(tmp_path, capsys):

@@ -7,7 +7,6 @@ import torch
 from torchrl.envs import EnvBase
 
 from code_torchrl.envs import SwarmAvoidanceEnv, workspace
-
 from test_env_rollout import _policy, assert_same
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -21,7 +21,8 @@ class AgentQConfig(OffPolicyConfig):
 
     def build(self, task: TaskSpec, exploration: ExplorationConfig) -> Learner:
         actor, explore = self.actor_and_exploration(task, exploration)
-        critic = AgentCritic(task.n_agents, task.obs_dim, hidden_size=self.critic_hidden, features=self.critic_input(task))
+        critic = AgentCritic(task.n_agents, task.obs_dim, hidden_size=self.critic_hidden,
+                             features=self.critic_input(task))
         loss = self.loss_class(actor, critic, n_agents=task.n_agents, gamma=self.gamma,
                                action_penalty=self.action_penalty)
         return self.learner(actor, explore, loss)

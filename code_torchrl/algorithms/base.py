@@ -21,7 +21,15 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.objectives import LossModule, SoftUpdate
 
 from code_torchrl.errors import ConfigError, check
-from code_torchrl.models import FEATURES, ActorSpec, AnnealedEpsilon, EpsilonMixExploration, GRUActor, build_actor, make_features
+from code_torchrl.models import (
+    FEATURES,
+    ActorSpec,
+    AnnealedEpsilon,
+    EpsilonMixExploration,
+    GRUActor,
+    build_actor,
+    make_features,
+)
 
 from .learner import Learner
 
@@ -217,5 +225,6 @@ def algo_config(node: DictConfig | dict[str, Any]) -> AlgoConfig:
     fields = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(node) - fields)
     if unknown:
-        raise ConfigError(f"algo.{unknown[0]} is not an option of algo={name}; its options: {', '.join(sorted(fields))}")
+        raise ConfigError(f"algo.{unknown[0]} is not an option of algo={name}; "
+                          f"its options: {', '.join(sorted(fields))}")
     return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(cls), node))

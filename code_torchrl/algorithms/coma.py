@@ -79,4 +79,5 @@ class ComaConfig(AlgoConfig):
         return Learner.assemble(actor, explore, loss, {"actor": self.actor_lr, "critic": self.critic_lr},
                                 self.grad_clip, updater, on_policy=True,
                                 updates_per_episode=self.updates_per_episode, actor_updates=self.actor_updates,
-                                extra_groups=None if loss.log_alpha is None else {"alpha": ([loss.log_alpha], self.alpha_lr)})
+                                extra_groups=(None if loss.log_alpha is None
+                                              else {"alpha": ([loss.log_alpha], self.alpha_lr)}))

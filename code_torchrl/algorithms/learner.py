@@ -83,7 +83,8 @@ class Learner:
             exploration=exploration,
             loss=loss,
             # fused: one kernel for every parameter of a group (on CPU too); the loop over tensors costs more
-            optimizers={name: torch.optim.Adam(params, lr=lrs[name], fused=True) for name, params in parameters.items()},
+            optimizers={name: torch.optim.Adam(params, lr=lrs[name], fused=True)
+                        for name, params in parameters.items()},
             parameters=parameters,
             target_updater=target_updater,
             grad_clip=grad_clip,

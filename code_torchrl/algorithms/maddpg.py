@@ -58,7 +58,8 @@ class MADDPGConfig(OffPolicyConfig):
 
     def check(self) -> None:
         super().check()
-        check(self.actor_encoder in ACTOR_ENCODERS, "algo.actor_encoder", self.actor_encoder, " | ".join(ACTOR_ENCODERS))
+        check(self.actor_encoder in ACTOR_ENCODERS, "algo.actor_encoder", self.actor_encoder,
+              " | ".join(ACTOR_ENCODERS))
         check(self.actor_encoder != "set" or self.actor_features == "ego", "algo.actor_features", self.actor_features,
               "ego with algo.actor_encoder=set (the set encoder puts each row in the heading frame itself)")
         check(self.critic_encoder in CRITIC_ENCODERS, "algo.critic_encoder", self.critic_encoder,

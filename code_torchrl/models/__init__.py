@@ -19,10 +19,10 @@ Nothing here depends on the objectives in ``code_torchrl.losses``.
 
 from .actors import ACTOR_ENCODERS, ActorSpec, CategoricalGRUActor, GRUActor, GRUActorNet, build_actor, heading_bins
 from .critics import (
+    COMA_OWN_ACTIONS,
     AgentCritic,
     AgentValueCritic,
     BranchCritic,
-    COMA_OWN_ACTIONS,
     CentralCritic,
     ComaCritic,
     CriticEnsemble,
@@ -40,10 +40,10 @@ from .exploration import (
     epsilon_mixed_probs,
     make_policy,
 )
+from .features import FEATURES, ClosestApproachFeatures, EgoFrameFeatures, StepMarginFeatures, make_features
 from .set_critic import CRITIC_ENCODERS, SetCritic
 from .set_encoder import SetEncoder
 from .shield import SHIELD_KEYS, OneStepShield
-from .features import FEATURES, ClosestApproachFeatures, EgoFrameFeatures, StepMarginFeatures, make_features
 
 __all__ = [
     "ACTOR_ENCODERS",

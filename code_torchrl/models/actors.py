@@ -177,7 +177,8 @@ class GRUActor(TensorDictModuleBase):
         of its set encoder follow the new swarm. Only a set encoder's actor flies another size."""
         n_agents, rows = int(n_agents), int(n_agents) + int(n_obstacles)
         if n_agents < 1 or int(n_obstacles) < 0:
-            raise ValueError(f"n_agents={n_agents!r}, n_obstacles={n_obstacles!r} are invalid; expected ints >= 1 and >= 0")
+            raise ValueError(f"n_agents={n_agents!r}, n_obstacles={n_obstacles!r} are invalid; "
+                             "expected ints >= 1 and >= 0")
         if (n_agents, rows) == (self.n_agents, self.obs_shape[0]):
             return self
         if not self.any_rows:
@@ -187,7 +188,8 @@ class GRUActor(TensorDictModuleBase):
                 "train it with algo.actor_encoder=set for other sizes")
         other = copy.copy(self)
         # its own tables of submodules, parameters and buffers, holding the same objects
-        other._modules, other._parameters, other._buffers = dict(self._modules), dict(self._parameters), dict(self._buffers)
+        other._modules, other._parameters, other._buffers = (dict(self._modules), dict(self._parameters),
+                                                             dict(self._buffers))
         other.features = self.features.for_uavs(n_agents)
         other.n_agents, other.obs_shape = n_agents, (rows, *self.obs_shape[1:])
         return other

@@ -35,7 +35,8 @@ __all__ = [
 ]
 
 
-def per_agent_features(features: nn.Module | None, observation: torch.Tensor, n_agents: int | None = None) -> torch.Tensor:
+def per_agent_features(features: nn.Module | None, observation: torch.Tensor,
+                       n_agents: int | None = None) -> torch.Tensor:
     """``features`` applied to each agent's observation before a critic's own layers (as is for ``None``).
 
     ``observation`` is the joint one ``[*, n * D]`` when ``n_agents`` is given (-> ``[*, n * F]``),
@@ -256,8 +257,8 @@ class AgentCritic(BranchCritic):
     its own action.
     """
 
-    def __init__(self, n_agents: int, obs_dim: int, *, agent_id: bool = True, branch_size: int = 32, hidden_size: int = 256,
-                 features: nn.Module | None = None):
+    def __init__(self, n_agents: int, obs_dim: int, *, agent_id: bool = True, branch_size: int = 32,
+                 hidden_size: int = 256, features: nn.Module | None = None):
         self.n_agents, self.obs_dim, self.agent_id = int(n_agents), int(obs_dim), bool(agent_id)
         obs_in = _agent_input_dim(features, obs_dim)
         super().__init__([obs_in + (self.n_agents if agent_id else 0), 1],
@@ -281,8 +282,8 @@ class ShapleyCritic(BranchCritic):
     ``features`` maps each agent's part of the joint observation first.
     """
 
-    def __init__(self, n_agents: int, obs_dim: int, state_dim: int | None, *, branch_size: int = 32, hidden_size: int = 256,
-                 features: nn.Module | None = None):
+    def __init__(self, n_agents: int, obs_dim: int, state_dim: int | None, *, branch_size: int = 32,
+                 hidden_size: int = 256, features: nn.Module | None = None):
         self.n_agents, self.obs_dim = int(n_agents), int(obs_dim)
         self.state_dim = int(state_dim) if state_dim else 0
         obs_in = self.n_agents * _agent_input_dim(features, obs_dim)
@@ -294,7 +295,8 @@ class ShapleyCritic(BranchCritic):
         mask = action_mask.to(action.dtype)
         a, m, ag = torch.broadcast_tensors(action * mask, mask, agent.to(action.dtype))
         observation = per_agent_features(self.features, observation, self.n_agents)
-        return self.branches_forward(*self._with_state(state, bool(self.state_dim), [observation, torch.cat([a, m, ag], -1)]))
+        return self.branches_forward(*self._with_state(state, bool(self.state_dim),
+                                                       [observation, torch.cat([a, m, ag], -1)]))
 
 
 #: how :class:`ComaCritic` represents agent ``i``'s own bin (``algo.critic_own_action``)

@@ -47,7 +47,8 @@ class AnnealedEpsilon(TensorDictModuleBase):
     def __init__(self, *, eps_init: float, eps_end: float, annealing_episodes: int):
         super().__init__()
         if not 0.0 < eps_end <= eps_init <= 1.0:
-            raise ValueError(f"eps_init={eps_init!r}, eps_end={eps_end!r} are invalid; need 0 < eps_end <= eps_init <= 1")
+            raise ValueError(f"eps_init={eps_init!r}, eps_end={eps_end!r} are invalid; "
+                             "need 0 < eps_end <= eps_init <= 1")
         if annealing_episodes < 1:
             raise ValueError(f"annealing_episodes={annealing_episodes!r} is invalid; need an int >= 1")
         self.eps_init, self.eps_end = float(eps_init), float(eps_end)

@@ -8,8 +8,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["EgoFrameFeatures", "ClosestApproachFeatures", "FEATURES", "StepMarginFeatures", "ego_frame", "make_features",
-           "way_to_target"]
+__all__ = ["EgoFrameFeatures", "ClosestApproachFeatures", "FEATURES", "StepMarginFeatures", "ego_frame",
+           "make_features", "way_to_target"]
 
 
 class EgoFrameFeatures(nn.Module):

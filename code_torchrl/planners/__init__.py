@@ -37,5 +37,5 @@ def make_planner(name: str, **kwargs: Any) -> Policy:
     return builder(**kwargs)
 
 
-__all__ = ["Policy", "ActorPolicy", "ShieldedPolicy", "E2CoopPolicy", "ORCAPolicy", "APFPolicy", "StraightPolicy", "RandomPolicy",
-           "PLANNERS", "make_planner", "base_env"]
+__all__ = ["Policy", "ActorPolicy", "ShieldedPolicy", "E2CoopPolicy", "ORCAPolicy", "APFPolicy", "StraightPolicy",
+           "RandomPolicy", "PLANNERS", "make_planner", "base_env"]

@@ -68,7 +68,8 @@ class Policy(TensorDictModuleBase):
 
     def _require_env(self):
         if self.env is None:
-            raise RuntimeError(f"{type(self).__name__} reads the scene from the environment: call policy.bind(env) first")
+            raise RuntimeError(f"{type(self).__name__} reads the scene from the environment: "
+                               "call policy.bind(env) first")
         return self.env
 
     def reset_rows(self, mask: torch.Tensor | None) -> None:

@@ -147,7 +147,8 @@ class E2CoopSteps:
         for f in fields(self):
             value = getattr(self, f.name)
             if value not in STEP_CHOICES[f.name]:
-                raise ValueError(f"E2CoopPolicy: {f.name}={value!r} is invalid; allowed: {' | '.join(STEP_CHOICES[f.name])}")
+                raise ValueError(f"E2CoopPolicy: {f.name}={value!r} is invalid; "
+                                 f"allowed: {' | '.join(STEP_CHOICES[f.name])}")
 
 
 VARIANTS: dict[str, E2CoopSteps] = {
@@ -235,11 +236,14 @@ class E2CoopPolicy(Policy):
         if variant not in VARIANTS:
             raise ValueError(f"E2CoopPolicy: variant={variant!r} is invalid; allowed: {' | '.join(VARIANTS)}")
         if particles < 2 or iterations < 0 or n_points < 2:
-            raise ValueError(f"E2CoopPolicy: particles={particles} (>= 2), iterations={iterations} (>= 0), n_points={n_points} (>= 2)")
+            raise ValueError(f"E2CoopPolicy: particles={particles} (>= 2), iterations={iterations} (>= 0), "
+                             f"n_points={n_points} (>= 2)")
         if pixel <= 0 or swarm_guard < 0 or swarm_speed < 0:
-            raise ValueError(f"E2CoopPolicy: pixel={pixel} (> 0), swarm_guard={swarm_guard} (>= 0), swarm_speed={swarm_speed} (>= 0)")
+            raise ValueError(f"E2CoopPolicy: pixel={pixel} (> 0), swarm_guard={swarm_guard} (>= 0), "
+                             f"swarm_speed={swarm_speed} (>= 0)")
         if centre_step is not None and not (math.isfinite(centre_step) and centre_step >= 0):
-            raise ValueError(f"E2CoopPolicy: centre_step={centre_step!r} is invalid; allowed: None or a finite number >= 0 (m per step)")
+            raise ValueError(f"E2CoopPolicy: centre_step={centre_step!r} is invalid; "
+                             "allowed: None or a finite number >= 0 (m per step)")
         overrides = {k: v for k, v in dict(trigger=trigger, field=field, arc=arc, cost=cost, pso=pso, init=init).items()
                      if v is not None}
         self.steps = replace(VARIANTS[variant], **overrides)
@@ -384,7 +388,8 @@ class E2CoopPolicy(Policy):
 
     # ------------------------------------------------------------------ fields
     def _field_members(self, px, py, ctx, times, with_penalty: bool = False):
-        """Analytic potential U, |∇U| and (optionally) the safety penalty at points (x, y) [K, P, N] at ``times`` [N]."""
+        """Analytic potential U, |∇U| and (optionally) the safety penalty at points (x, y) [K, P, N] at
+        ``times`` [N]."""
         g, a = self.guard, 10.0 * self.alpha
         sx, sy = ctx["src_x"], ctx["src_y"]  # [S, K]
         vx, vy = ctx["src_vx"], ctx["src_vy"]
@@ -413,7 +418,8 @@ class E2CoopPolicy(Policy):
         return torch.exp(-0.5 * (s_px / self.sigma) ** 2) / (self.sigma * math.sqrt(2 * math.pi))
 
     def _sample_window(self, img, px, py, win0):
-        """Bilinear samples of window images ``img`` [K, H, W] (pixel (0, 0) at pixel coords ``win0`` [K, 2]), zero outside the image."""
+        """Bilinear samples of window images ``img`` [K, H, W] (pixel (0, 0) at pixel coords ``win0`` [K, 2]),
+        zero outside the image."""
         K, H, W = img.shape
         gx = (px / self.pixel - win0[:, 0, None, None]) / max(W - 1, 1) * 2 - 1
         gy = (py / self.pixel - win0[:, 1, None, None]) / max(H - 1, 1) * 2 - 1
@@ -523,7 +529,8 @@ class E2CoopPolicy(Policy):
         member_ok = active[idx_b] & ~is_self
         ok = torch.cat([torch.ones_like(scale_o, dtype=torch.bool), member_ok], 1) & (d0 <= e.sensing_range)
         src_scale = torch.cat([scale_o, scale_m], 1) * ok
-        d_safe = torch.cat([torch.full_like(scale_o, e.d_obs), torch.full_like(scale_m, e.d_v2v)], 1) + self.safety_margin
+        d_safe = (torch.cat([torch.full_like(scale_o, e.d_obs), torch.full_like(scale_m, e.d_v2v)], 1)
+                  + self.safety_margin)
         ctx.update(
             src_x=src_pos[..., 0].T.contiguous(), src_y=src_pos[..., 1].T.contiguous(),
             src_vx=src_vel[..., 0].T.contiguous(), src_vy=src_vel[..., 1].T.contiguous(),
