@@ -15,9 +15,8 @@ UAV–intruder and UAV–UAV distance (the env's swept distances), collision, he
 reversals (sign changes between successive turns larger than ``--turn-eps`` rad, summed
 over the UAVs; also with turns over 1° and over 5° only) and planning time per avoiding UAV
 (policy-call wall time / UAVs that ran the PSO in it, over calls with any). Runs are grouped
-v = 0–4 and v = 5–10, as in
-issue 15, next to the numbers of the authors' MATLAB code from that issue (GNU Octave
-7.3, 3 runs per speed; 1.2–1.4 s per avoiding UAV) and of one run per speed of their
+v = 0–4 and v = 5–10, next to the numbers of the authors' MATLAB code (GNU Octave
+7.3, 3 runs per speed; 1.2–1.4 s per avoiding UAV; docs/results/e2coop.md) and of one run per speed of their
 script under Octave (``bench/e2coop_octave_phases.py``; docs/results/e2coop.md).
 
 A variant is ``authors`` or ``project`` optionally followed by ``:key=value,...`` planner
@@ -45,7 +44,7 @@ from code_torchrl.evaluate import cpu_model  # noqa: E402
 from code_torchrl.planners import E2CoopPolicy  # noqa: E402
 from code_torchrl.planners.e2coop import VARIANTS  # noqa: E402
 
-AUTHORS_REFERENCE = {  # issue 15: the authors' code under GNU Octave 7.3, 3 runs per speed
+AUTHORS_REFERENCE = {  # the authors' code under GNU Octave 7.3, 3 runs per speed
     "5–10": {"energy": "10.8 ± 1.3", "u2o": "17.9 (min 13.95)", "u2u": "32.2 (min 31.1)", "collisions": "0 / 18",
              "reversals": "4–5", "planning_ms": "1200–1400"},
     "0–4": {"energy": "7.5 ± 0.4", "u2o": "17.9 (min 16.75)", "u2u": "31.8", "collisions": "0 / 15",
@@ -201,7 +200,7 @@ def table(results: dict[str, dict[str, dict]]) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for group in GROUPS:
         ref = AUTHORS_REFERENCE[group]
-        lines.append(f"| {group} | *authors' code (issue 15)* | {ref['energy']} | | | | {ref['u2o']} | {ref['u2u']} | "
+        lines.append(f"| {group} | *authors' code (Octave)* | {ref['energy']} | | | | {ref['u2o']} | {ref['u2u']} | "
                      f"{ref['collisions']} | | {ref['reversals']} | | | {ref['planning_ms']} |")
         octave = AUTHORS_OCTAVE[group]
         lines.append(f"| {group} | *authors' code, Octave, 1 run per speed* | "
