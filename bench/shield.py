@@ -69,6 +69,7 @@ def measure(checkpoints: list[str], buffers: list[float], straight: bool, seed: 
 
 
 def _cell(values: list[float]) -> str:
+    """mean ± std and the IQM [95 % CI] of one column over the runs."""
     t = torch.tensor(values, dtype=torch.float64)
     text = f"{t.mean():.2f} ± {t.std():.2f}" if len(values) > 1 else f"{t.mean():.2f}"
     stats = iqm_ci(values) if len(values) > 1 else None
@@ -80,7 +81,9 @@ def table(results: dict[tuple[str, str], list[dict[str, float]]]) -> str:
              "| success per run |",
              "|---|---|---|---|---|---|---|---|---|"]
     for (which, setting), rows in results.items():
-        cells = [_cell([r[k] for r in rows]) if k in rows[0] else "–" for k in COLUMNS]
+        # the shield's share in per cent: it changes a few decisions in a hundred
+        cells = [_cell([r[k] * (100 if k == "shield_share" else 1) for r in rows]) if k in rows[0] else "–"
+                 for k in COLUMNS]
         per_run = ", ".join(f"{r['success_rate']:.2f}" for r in rows)
         lines.append(f"| {which} | {setting} | {len(rows)} | " + " | ".join(cells) + f" | {per_run} |")
     return "\n".join(lines)
