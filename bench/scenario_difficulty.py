@@ -22,8 +22,7 @@ name of a preset in ``conf/env/`` (``2u1o`` … ``16u8o``: the values
     python bench/scenario_difficulty.py --policy explore --scenarios 8u4o --env formation_spacing=40
     python bench/scenario_difficulty.py --policy explore --shield --scenarios 2u1o 3u2o 5u3o 8u4o 16u8o --episodes 512
     python bench/scenario_difficulty.py --policy explore --shield --scenarios 3u2o --env reward=min --env r_energy=2
-    python bench/scenario_difficulty.py --policy explore --scenarios 5u3o 8u4o \
-        --agent-fraction 0.25 --noise-correlation 0.8
+    python bench/scenario_difficulty.py --policy explore --scenarios 5u3o 8u4o --agent-fraction 0.25
 """
 from __future__ import annotations
 
@@ -72,15 +71,14 @@ def env_override(text: str) -> tuple[str, Any]:
 
 def first_episode_metrics(episodes: int, seed: int, policy: str = "straight", noise_std: float = 0.5,
                           shield_buffer: float | None = None, agent_fraction: float = 1.0,
-                          noise_correlation: float = 0.0, **scenario: Any) -> dict[str, float]:
+                          **scenario: Any) -> dict[str, float]:
     """``shield_buffer``: the policy's actions pass the one-step shield with that buffer, as in a
-    ``train.shield=true`` run (``None``: no shield). ``agent_fraction`` / ``noise_correlation``:
-    the exploration options of the same names."""
+    ``train.shield=true`` run (``None``: no shield). ``agent_fraction``: the exploration option of
+    that name."""
     env = SwarmAvoidanceEnv(batch_size=episodes, seed=seed, **scenario)
     shield = None if shield_buffer is None else OneStepShield.for_env(env, buffer=shield_buffer)
     # the training's exploration module at eps = 1 on a zero actor output: pure N(0, noise_std), clipped
-    explore = EpsilonMixExploration(eps_init=1.0, eps_end=1.0, noise_std=noise_std, agent_fraction=agent_fraction,
-                                    noise_correlation=noise_correlation)
+    explore = EpsilonMixExploration(eps_init=1.0, eps_end=1.0, noise_std=noise_std, agent_fraction=agent_fraction)
     if policy == "explore":
         torch.manual_seed(seed)  # the module draws from the global generator, as in training
     td = env.reset()
@@ -133,9 +131,6 @@ def main() -> None:
                         help="explore: the exploration noise (exploration.noise_std)")
     parser.add_argument("--agent-fraction", type=float, default=1.0,
                         help="explore: the share of UAVs that explore, drawn per episode (exploration.agent_fraction)")
-    parser.add_argument("--noise-correlation", type=float, default=0.0,
-                        help="explore: AR(1) coefficient of each UAV's noise over the steps "
-                             "(exploration.noise_correlation)")
     parser.add_argument("--env", type=env_override, action="append", default=[], metavar="KEY=VALUE",
                         help="an environment argument for every scenario, e.g. formation_spacing=40")
     parser.add_argument("--shield", action="store_true",
@@ -150,8 +145,6 @@ def main() -> None:
         parser.error(f"--noise-std={args.noise_std} is invalid; allowed: a number > 0")
     if not 0 < args.agent_fraction <= 1:
         parser.error(f"--agent-fraction={args.agent_fraction} is invalid; allowed: a number in (0, 1]")
-    if not 0 <= args.noise_correlation < 1:
-        parser.error(f"--noise-correlation={args.noise_correlation} is invalid; allowed: a number in [0, 1)")
     if not args.shield_buffer >= 0:
         parser.error(f"--shield-buffer={args.shield_buffer} is invalid; allowed: metres >= 0")
     allowed = set(inspect.signature(SwarmAvoidanceEnv.__init__).parameters) - {"self", "batch_size", "seed", "device"}
@@ -162,7 +155,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     what = ("straight flight (path following, no avoidance)" if args.policy == "straight"
             else f"pure exploration (N(0, {args.noise_std}) heading changes, on a share {args.agent_fraction} "
-                 f"of the UAVs, step-to-step correlation {args.noise_correlation})")
+                 "of the UAVs)")
     extra = "".join(f", {k}={v}" for k, v in args.env)
     if args.shield:
         extra += f", through the one-step shield (buffer {args.shield_buffer} m)"
@@ -174,8 +167,7 @@ def main() -> None:
     for kwargs in scenarios:
         try:
             r = first_episode_metrics(args.episodes, args.seed, args.policy, args.noise_std,
-                                      args.shield_buffer if args.shield else None, args.agent_fraction,
-                                      args.noise_correlation, **kwargs)
+                                      args.shield_buffer if args.shield else None, args.agent_fraction, **kwargs)
         except ValueError as err:  # an out-of-range value, named by the environment
             raise SystemExit(f"scenario_difficulty: {err}")
         fmt = lambda v: "–" if v != v else f"{v:.1f}"  # noqa: E731

@@ -1,12 +1,11 @@
-"""Time and page faults of one gradient update, with glibc's default malloc and with
-``train.retain_freed_memory`` (``code_torchrl.runtime.retain_freed_memory``).
+"""Time, page faults and peak memory of one gradient update of the large-swarm recipe.
 
-Each (scenario, setting) runs in a fresh process (the setting is process-wide and cannot be
-undone): it trains ``--episodes`` episodes of the large-swarm recipe (``+experiment=curriculum_5u3o``
-from scratch on the scenario: set actor, set critic, the shield) to fill the replay buffer, then
-times ``--updates`` gradient updates on one fixed replayed batch, after one untimed update (the
-default 10 include one update that computes CoDe's counterfactual baseline, ``algo.baseline_every=10``,
-as training does).
+Each scenario runs in a fresh process, so that the peak memory is that scenario's: it trains
+``--episodes`` episodes of the large-swarm recipe (``+experiment=curriculum_5u3o`` from scratch
+on the scenario: set actor, set critic, the shield) to fill the replay buffer, then times
+``--updates`` gradient updates on one fixed replayed batch, after one untimed update (the
+default 10 include one update that computes CoDe's counterfactual baseline,
+``algo.baseline_every=10``, as training does).
 Prints a markdown table: wall and CPU seconds per update, minor page faults per update, both split
 into the updates that compute the baseline and the others, the process's peak memory.
 
@@ -25,12 +24,10 @@ CHILD = r"""
 import json, resource, sys, time
 import torch
 from hydra import compose, initialize_config_module
-from code_torchrl.runtime import peak_memory_mb, retain_freed_memory
+from code_torchrl.runtime import peak_memory_mb
 from code_torchrl.train import Trainer
 
-env, retain, episodes, updates, run_dir = (sys.argv[1], sys.argv[2] == "1", int(sys.argv[3]), int(sys.argv[4]),
-                                           sys.argv[5])
-applied = retain_freed_memory() if retain else False
+env, episodes, updates, run_dir = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 with initialize_config_module(config_module="code_torchrl.conf", version_base="1.3"):
     cfg = compose("config", overrides=[
         "+experiment=curriculum_5u3o", f"env={env}", "train.init_from=", f"train.episodes={episodes}",
@@ -54,7 +51,7 @@ r1 = resource.getrusage(resource.RUSAGE_SELF)
 def mean(xs, pick):
     xs = [x for x, b in zip(xs, with_baseline) if b == pick]
     return sum(xs) / len(xs) if xs else None
-print(json.dumps({"applied": applied, "wall_s": (time.perf_counter() - t0) / updates,
+print(json.dumps({"wall_s": (time.perf_counter() - t0) / updates,
                   "cpu_s": (time.process_time() - c0) / updates, "faults": (r1.ru_minflt - r0.ru_minflt) / updates,
                   "cpu_baseline_s": mean(cpu, True), "cpu_other_s": mean(cpu, False),
                   "faults_baseline": mean(faults, True), "faults_other": mean(faults, False),
@@ -62,9 +59,9 @@ print(json.dumps({"applied": applied, "wall_s": (time.perf_counter() - t0) / upd
 """
 
 
-def measure(env: str, retain: bool, episodes: int, updates: int) -> dict:
+def measure(env: str, episodes: int, updates: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        out = subprocess.run([sys.executable, "-c", CHILD, env, str(int(retain)), str(episodes), str(updates), tmp],
+        out = subprocess.run([sys.executable, "-c", CHILD, env, str(episodes), str(updates), tmp],
                              capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, check=False)
     if out.returncode != 0:
         sys.exit(f"update_memory: the measurement of {env} failed: {out.stderr.strip().splitlines()[-1]}")
@@ -80,21 +77,16 @@ def main() -> None:
     if args.episodes < 32 or args.updates < 1:
         sys.exit(f"update_memory: --episodes {args.episodes} / --updates {args.updates} are invalid; "
                  "allowed: --episodes >= 32 (one replayed batch), --updates >= 1")
-    print("| scenario | malloc | s per update (wall / CPU) | page faults per update "
+    print("| scenario | s per update (wall / CPU) | page faults per update "
           "| CPU s: update with the baseline / the others | page faults: with the baseline / the others "
           "| peak memory (MB) | valid steps in the batch |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for env in args.scenarios:
-        for retain in (False, True):
-            r = measure(env, retain, args.episodes, args.updates)
-            label = "retain freed memory" if retain else "glibc default"
-            if retain and not r["applied"]:
-                label += " (not applied: no glibc)"
-            split = " / ".join("–" if r[k] is None else f"{r[k]:.2f}" for k in ("cpu_baseline_s", "cpu_other_s"))
-            split_faults = " / ".join("–" if r[k] is None else f"{r[k]:,.0f}"
-                                      for k in ("faults_baseline", "faults_other"))
-            print(f"| {env.upper()} | {label} | {r['wall_s']:.2f} / {r['cpu_s']:.2f} | {r['faults']:,.0f} | {split} | "
-                  f"{split_faults} | {r['peak_mb']:,.0f} | {r['valid_steps']} |", flush=True)
+        r = measure(env, args.episodes, args.updates)
+        split = " / ".join("–" if r[k] is None else f"{r[k]:.2f}" for k in ("cpu_baseline_s", "cpu_other_s"))
+        split_faults = " / ".join("–" if r[k] is None else f"{r[k]:,.0f}" for k in ("faults_baseline", "faults_other"))
+        print(f"| {env.upper()} | {r['wall_s']:.2f} / {r['cpu_s']:.2f} | {r['faults']:,.0f} | {split} | "
+              f"{split_faults} | {r['peak_mb']:,.0f} | {r['valid_steps']} |", flush=True)
 
 if __name__ == "__main__":
     main()

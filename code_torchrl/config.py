@@ -13,7 +13,7 @@ import json
 import re
 from dataclasses import dataclass, field, fields
 from importlib import resources
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import torch
 from hydra.core.config_store import ConfigStore
@@ -115,9 +115,6 @@ class TrainConfig:
     # a code-train checkpoint whose networks (actor, critics, targets, as its run ended) start this
     # run, with fresh optimisers and an empty replay buffer: a curriculum stage, a fine-tuning
     init_from: str = ""
-    # code-train only: glibc malloc keeps freed memory instead of unmapping large blocks
-    # (code_torchrl.runtime): the same numbers, faster large-swarm updates, a higher peak memory
-    retain_freed_memory: bool = False
 
 
 @dataclass
@@ -150,6 +147,52 @@ PRE_OPTION_VALUES_OF: dict[str, dict[str, Any]] = {
 }
 
 
+class RemovedOption(NamedTuple):
+    """An option taken out of the schema, kept here for the runs saved while it existed."""
+
+    neutral: Any  # the value at which it behaved as the code does now
+    last_commit: str  # the last commit that had it (git show COMMIT)
+    budget: bool = False  # it set how a run was run, not what it learned: any saved value is dropped
+    hashed_by: tuple[str, ...] = ()  # the algorithms whose folder hash covered it (at its neutral value)
+
+
+#: Options that no preset or experiment used, removed after their ablation (docs/runs.md, "Removed
+#: options"). A saved run holding one at its neutral value (a budget one at any value) loads, compares
+#: and resumes as if it never had it; at another value its actor still loads and evaluates, but the
+#: run cannot be continued.
+REMOVED_OPTIONS: dict[str, RemovedOption] = {
+    "exploration.noise_correlation": RemovedOption(0.0, "060361e"),
+    "algo.greedy_pull": RemovedOption(0.0, "060361e", hashed_by=("code", "naive_default")),
+    "train.retain_freed_memory": RemovedOption(False, "060361e", budget=True),
+}
+
+
+def removed_options_used(saved: Mapping[str, Any]) -> dict[str, Any]:
+    """The removed options (flat keys) a saved config set to a value that today's code cannot train with."""
+    flat = _flatten(saved)
+    return {key: flat[key] for key, option in REMOVED_OPTIONS.items()
+            if key in flat and not option.budget and flat[key] != option.neutral}
+
+
+def describe_removed(used: Mapping[str, Any]) -> str:
+    """``key=value`` of each of ``used`` and the commit that last had it, for one-line errors."""
+    by_commit: dict[str, list[str]] = {}
+    for key, value in used.items():
+        by_commit.setdefault(REMOVED_OPTIONS[key].last_commit, []).append(f"{key}={value}")
+    return "; ".join(f"{' and '.join(items)} ({'options' if len(items) > 1 else 'an option'} removed after commit "
+                     f"{commit})" for commit, items in by_commit.items())
+
+
+def _without_removed(values: Mapping[str, Any]) -> dict[str, Any]:
+    """``values`` less every removed option, whatever its value: the schema no longer has the key."""
+    out = dict(values)
+    for key in REMOVED_OPTIONS:
+        node, _, leaf = key.partition(".")
+        if isinstance(out.get(node), Mapping) and leaf in out[node]:
+            out[node] = {name: value for name, value in out[node].items() if name != leaf}
+    return out
+
+
 def _saved_algorithm(saved: Mapping[str, Any]) -> type[AlgoConfig]:
     name = (saved.get("algo") or {}).get("name")
     if name not in ALGORITHMS:
@@ -168,8 +211,9 @@ def _only_options_of(cls: type[AlgoConfig], values: Mapping[str, Any]) -> dict[s
 
 
 def _saved_options(cls: type[AlgoConfig], saved: Mapping[str, Any]) -> dict[str, Any]:
-    """:func:`_only_options_of` a saved config, less the keys :data:`PRE_OPTION_VALUES_OF` fixes for it."""
-    out = _only_options_of(cls, saved)
+    """:func:`_only_options_of` a saved config, less the removed options and the keys
+    :data:`PRE_OPTION_VALUES_OF` fixes for it."""
+    out = _only_options_of(cls, _without_removed(saved))
     if "algo" in out and "features" not in out["algo"]:
         fixed = PRE_OPTION_VALUES_OF.get(cls.name, {})
         out["algo"] = {key: value for key, value in out["algo"].items() if key not in fixed}
@@ -183,7 +227,8 @@ def _pre_option_defaults(cls: type[AlgoConfig]) -> Any:
 
 
 def saved_config(saved: dict[str, Any]) -> Any:
-    """A run's saved config on its algorithm's schema: keys it lacks get the values it was trained with."""
+    """A run's saved config on its algorithm's schema: keys it lacks get the values it was trained with,
+    removed options are dropped whatever their value (they changed how a run trained, not its networks)."""
     cls = _saved_algorithm(saved)
     return OmegaConf.merge(_pre_option_defaults(cls), _saved_options(cls, saved))
 
@@ -193,7 +238,7 @@ def saved_config(saved: dict[str, Any]) -> Any:
 # configuration hash that names multirun folders.
 BUDGET_KEYS = (
     "train.episodes", "train.time_budget_s", "train.stop_at_success", "train.resume", "train.overwrite",
-    "train.progress", "train.keep_buffer", "train.checkpoint_every", "train.retain_freed_memory", "run_dir",
+    "train.progress", "train.keep_buffer", "train.checkpoint_every", "run_dir",
 )
 
 
@@ -224,9 +269,12 @@ def comparable(cfg: Any) -> dict[str, Any]:
 def comparable_saved(saved: Any) -> dict[str, Any]:
     """:func:`comparable` of a saved config, a key it lacks (a run made before the key existed)
     taken at the value the run was trained with (:func:`saved_config`): its schema default,
-    or the earlier behaviour where the default has changed since (``PRE_OPTION_VALUES``)."""
+    or the earlier behaviour where the default has changed since (``PRE_OPTION_VALUES``). A removed
+    option stays only where the run set it otherwise than today's code behaves (:func:`removed_options_used`),
+    so that such a run never compares equal to a run of today's code."""
     cls = _saved_algorithm(saved)
-    return {**comparable(_pre_option_defaults(cls)), **comparable(_saved_options(cls, saved))}
+    return {**comparable(_pre_option_defaults(cls)), **comparable(_saved_options(cls, saved)),
+            **removed_options_used(saved)}
 
 
 def config_diff(saved: Any, requested: Any) -> list[str]:
@@ -241,18 +289,24 @@ def config_diff(saved: Any, requested: Any) -> list[str]:
 # code did before it existed: at that value a key stays out of the hash, so rerunning a sweep
 # made before it finds its finished runs. A key added later goes here with its neutral value.
 HASH_NEUTRAL: dict[str, Any] = {"algo.policy_delay": 1, "algo.buffer_steps": 0, "train.init_from": "",
-                                 "exploration.agent_fraction": 1.0, "exploration.noise_correlation": 0.0,
-                                 "train.shield_other_turns": 1, "algo.critic_own_action": "heads",
-                                 "env.backend": "torch", "algo.target_entropy_weight": None, "algo.alpha_lr": 0.01,
+                                 "exploration.agent_fraction": 1.0, "train.shield_other_turns": 1,
+                                 "algo.critic_own_action": "heads", "env.backend": "torch",
+                                 "algo.target_entropy_weight": None, "algo.alpha_lr": 0.01,
                                  "train.shield_penalty": 0.0, "algo.shield_imitation": 0.0,
                                  "train.shield_anneal_episodes": 0, "train.margin_shaping": 0.0}
 
 
 def config_hash(cfg: Any) -> str:
-    """Eight hex digits naming ``comparable(cfg)``: the same for the same run, whatever the budget
-    and whatever keys were added since at their neutral value (``HASH_NEUTRAL``)."""
-    flat = {key: value for key, value in comparable(cfg).items()
-            if not (key in HASH_NEUTRAL and value == HASH_NEUTRAL[key])}
+    """Eight hex digits naming ``comparable(cfg)``: the same for the same run, whatever the budget,
+    whatever keys were added since at their neutral value (``HASH_NEUTRAL``) and whatever keys were
+    removed since (``REMOVED_OPTIONS``: one that the hash covered counts at its neutral value)."""
+    flat = comparable(cfg)
+    for key, option in REMOVED_OPTIONS.items():  # absent today; a saved config may hold it at its neutral value
+        if option.budget or flat.get(key, option.neutral) == option.neutral:
+            flat.pop(key, None)
+            if flat.get("algo.name") in option.hashed_by:
+                flat[key] = option.neutral
+    flat = {key: value for key, value in flat.items() if not (key in HASH_NEUTRAL and value == HASH_NEUTRAL[key])}
     text = json.dumps(flat, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:8]
 
@@ -292,15 +346,18 @@ def register_configs() -> None:
 
 
 def composition_error(err: ConfigCompositionException) -> str:
-    """Hydra's composition error in one line; a key the chosen algorithm lacks names the keys it has."""
+    """Hydra's composition error in one line; a key the chosen algorithm lacks names the keys it has,
+    a removed option the commit that last had it."""
     cause = err.__cause__
     object_type = getattr(cause, "object_type", None)
+    removed = REMOVED_OPTIONS.get(getattr(cause, "full_key", None) or "")
+    note = f" (an option removed after commit {removed.last_commit})" if removed else ""
     if isinstance(cause, OmegaConfBaseException) and object_type in ALGORITHMS.values():
         options = ", ".join(sorted(f.name for f in fields(object_type)))
-        return f"{cause.full_key} is not an option of algo={object_type.name}; its options: {options}"
+        return f"{cause.full_key} is not an option of algo={object_type.name}{note}; its options: {options}"
     first, *rest = [line.strip() for line in str(err).splitlines() if line.strip()]
     if isinstance(cause, OmegaConfBaseException):
-        return f"{first} {str(cause.msg).splitlines()[0]}"
+        return f"{first} {str(cause.msg).splitlines()[0]}{note}"
     if rest and rest[0].startswith("Available options"):  # a group option that does not exist
         options = [o for o in rest[1:] if not o.startswith("Config search path") and "=" not in o]
         return f"{first}; {rest[0].lower()} {', '.join(o for o in options if not o.endswith('_schema'))}"
@@ -346,13 +403,10 @@ def validate(cfg: Any) -> None:
     _check(cfg.exploration.noise_std >= 0, "exploration.noise_std", cfg.exploration.noise_std, ">= 0")
     _check(0.0 < cfg.exploration.agent_fraction <= 1.0, "exploration.agent_fraction",
            cfg.exploration.agent_fraction, "a float in (0, 1]")
-    _check(0.0 <= cfg.exploration.noise_correlation < 1.0, "exploration.noise_correlation",
-           cfg.exploration.noise_correlation, "a float in [0, 1)")
-    if not ALGORITHMS[cfg.algo.name].noise_exploration:
-        for key in ("agent_fraction", "noise_correlation"):  # only their defaults, which change nothing
-            neutral = ExplorationConfig.__dataclass_fields__[key].default
-            _check(cfg.exploration[key] == neutral, f"exploration.{key}", cfg.exploration[key],
-                   f"{neutral} with algo={cfg.algo.name} (it explores by its own policy, not by exploration noise)")
+    if not ALGORITHMS[cfg.algo.name].noise_exploration:  # only its default, which changes nothing
+        neutral = ExplorationConfig.__dataclass_fields__["agent_fraction"].default
+        _check(cfg.exploration.agent_fraction == neutral, "exploration.agent_fraction", cfg.exploration.agent_fraction,
+               f"{neutral} with algo={cfg.algo.name} (it explores by its own policy, not by exploration noise)")
     _check(cfg.train.collector_workers >= 0
            and (cfg.train.collector_workers == 0 or cfg.train.num_envs % cfg.train.collector_workers == 0),
            "train.collector_workers", cfg.train.collector_workers, ">= 0 and dividing train.num_envs")

@@ -22,7 +22,7 @@ import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from code_torchrl.checkpoint import load_checkpoint, save_text
-from code_torchrl.config import ConfigError, config_diff
+from code_torchrl.config import ConfigError, config_diff, describe_removed, removed_options_used
 
 CHECKPOINT = "checkpoint.pt"
 SUMMARY = "summary.json"
@@ -115,11 +115,19 @@ class RunFolder:
         """The summary if the folder's run finished at least ``train.episodes`` with this config, or
         stopped at a success rate at least ``train.stop_at_success``.
 
-        Raises :class:`ConfigError` naming the keys that differ when the folder holds another config.
+        Raises :class:`ConfigError` naming the keys that differ when the folder holds another config,
+        or the removed options (``config.REMOVED_OPTIONS``) its run used.
         """
         if cfg.train.overwrite:
             return None
         if self.saved_config is not None:
+            removed = removed_options_used(self.saved_config)
+            if removed:
+                raise ConfigError(
+                    f"run folder {str(self.path)!r} holds a run trained with {describe_removed(removed)}: today's "
+                    "code cannot continue it (its actor still evaluates: code-eval, load_actor); pick another "
+                    "run_dir / hydra.run.dir, or pass train.overwrite=true to move that run aside"
+                )
             diff = config_diff(self.saved_config, cfg)
             if diff:
                 raise ConfigError(

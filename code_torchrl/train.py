@@ -46,7 +46,7 @@ from code_torchrl.environment import make_env
 from code_torchrl.evaluation import evaluate, shield_counts, shield_share, summarise
 from code_torchrl.models import CategoricalGRUActor, OneStepShield
 from code_torchrl.runfolder import CHECKPOINT, LEGACY_BUFFER, SUMMARY, RunFolder, buffer_name, remove_if_empty
-from code_torchrl.runtime import peak_memory_mb, retain_freed_memory
+from code_torchrl.runtime import peak_memory_mb
 from code_torchrl.shield_feedback import MarginShaping, shield_feedback
 from code_torchrl.trained_actor import load_networks
 
@@ -544,8 +544,6 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 def app(cfg: DictConfig) -> dict[str, Any]:
     """The Hydra application: validate, build, train, report."""
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    if cfg.train.retain_freed_memory:
-        retain_freed_memory()
     try:
         trainer = prepare(cfg)
     except (ConfigError, ValueError, FileNotFoundError, RuntimeError, OSError) as err:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -17,7 +16,6 @@ from .ops import (
     default_action_variants,
     masked_mean,
     masked_std,
-    replace_agent_actions,
     uniform_action_sampler,
 )
 
@@ -119,13 +117,6 @@ class CoDeLoss(MADDPGLoss):
         action_sampler: ``sampler(shape, device, dtype)`` for the ``K`` actions, ``shape =
             [*, n, J, K(, d)]``; defaults to uniform on the action box (global torch RNG).
         baseline_every: with ``"dpg"``, compute the baseline on every ``k``-th update only.
-        greedy_pull: with ``"dpg"``, also pull each ``pi(tau_i)`` toward the best of
-            ``num_samples`` uniform actions for agent ``i`` (the others' replayed actions
-            kept) wherever the critic rates it higher, weighted by how much higher
-            (coefficient; 0 = off). The deterministic gradient only follows the critic's
-            slope, which vanishes between two ways around an obstacle (turn left or
-            right); the sampled search looks beyond it. Logged as ``greedy_gain`` (an output
-            key only when the pull is on).
         The others as for :class:`~code_torchrl.losses.MADDPGLoss`.
     """
 
@@ -144,7 +135,6 @@ class CoDeLoss(MADDPGLoss):
         action_high: float | Sequence[float] = 1.0,
         action_sampler: ActionSampler | None = None,
         baseline_every: int = 1,
-        greedy_pull: float = 0.0,
         **maddpg: Any,
     ):
         if baseline not in BASELINES:
@@ -155,10 +145,6 @@ class CoDeLoss(MADDPGLoss):
             raise ValueError(f"num_samples={num_samples!r} is invalid; allowed: an int >= 1")
         if not sigma > 0.0:
             raise ValueError(f"sigma={sigma!r} is invalid; allowed: a float > 0")
-        if not (math.isfinite(greedy_pull) and greedy_pull >= 0.0):
-            raise ValueError(f"greedy_pull={greedy_pull!r} is invalid; allowed: a float >= 0")
-        if greedy_pull and actor_update != "dpg":
-            raise ValueError(f"greedy_pull={greedy_pull!r} needs actor_update='dpg', not {actor_update!r}")
         if not isinstance(baseline_every, int) or baseline_every < 1:
             raise ValueError(f"baseline_every={baseline_every!r} is invalid; allowed: an int >= 1")
         if baseline_every > 1 and actor_update != "dpg":
@@ -179,9 +165,6 @@ class CoDeLoss(MADDPGLoss):
         self.normalize_advantage = bool(normalize_advantage)
         self.action_sampler = action_sampler or uniform_action_sampler(action_low, action_high)
         self.baseline_every = baseline_every
-        self.greedy_pull = float(greedy_pull)
-        if self.greedy_pull:
-            self.out_keys = [*self.out_keys, "greedy_gain"]
 
     def compute_baseline(
         self,
@@ -233,36 +216,3 @@ class CoDeLoss(MADDPGLoss):
         if batch.vector_actions:
             log_prob = log_prob.sum(-1)  # isotropic Gaussian over the d components
         return -masked_mean(log_prob * weight.detach(), mask), adv
-
-    def actor_extras(self, batch: EpisodeBatch, joint_obs: torch.Tensor, loc: torch.Tensor,
-                     q_actor: torch.Tensor) -> tuple[torch.Tensor | None, dict[str, torch.Tensor]]:
-        """The greedy pull (``greedy_pull > 0``) and its mean gain."""
-        if not self.greedy_pull:
-            return None, {}
-        loss_greedy, gain = self._greedy_loss(batch, joint_obs, loc, q_actor)
-        with torch.no_grad():
-            gain = masked_mean(gain, batch.mask)
-        return self.greedy_pull * loss_greedy, {"greedy_gain": gain}
-
-    def _greedy_loss(self, batch: EpisodeBatch, obs_j, loc, q_actor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Gain-weighted squared distance of ``pi(tau_i)`` to agent ``i``'s best sampled action.
-
-        ``q_actor [N, n]``: ``Q`` with agent ``i``'s action from the actor (the deterministic
-        update's ``q_i``). Returns the loss and the gain ``[N, n]`` (0 where no sample beats the actor).
-        """
-        n, k, vector = self.n_agents, self.num_samples, batch.vector_actions
-        with torch.no_grad():
-            shape = (loc.shape[0], k, *loc.shape[1:])  # [N, K, n(, d)]
-            samples = self.action_sampler(torch.Size(shape), loc.device, loc.dtype)
-            joint = torch.stack([replace_agent_actions(batch.action, samples[:, j], vector=vector)
-                                 for j in range(k)], 1)
-            st = None if batch.state is None else batch.state.unsqueeze(-2)
-            q = self._critic(self._cached_detached_value_params, st, obs_j.unsqueeze(-2), joint.flatten(1, 2))
-            best, index = q.unflatten(1, (k, n)).max(1)  # [N, n]
-            gain = (best - q_actor).clamp_min(0.0)
-            pick = index.view(index.shape[0], 1, n, *([1] * vector)).expand(-1, 1, *loc.shape[1:])
-            target = samples.gather(1, pick).squeeze(1)  # [N, n(, d)]
-        err = (loc - target).pow(2)
-        if vector:
-            err = err.sum(-1)
-        return masked_mean(gain * err, batch.mask), gain

@@ -246,14 +246,6 @@ class MADDPGLoss(EpisodeLoss):
         """
         return batch.action.new_zeros(batch.action.shape[: joint_obs.ndim])
 
-    def actor_extras(self, batch: EpisodeBatch, joint_obs: torch.Tensor, loc: torch.Tensor,
-                     q_actor: torch.Tensor) -> tuple[torch.Tensor | None, dict[str, torch.Tensor]]:
-        """A term added to ``loss_actor`` and its detached diagnostics; MADDPG: none.
-
-        ``q_actor [N, n]``: ``Q`` with agent ``i``'s action from the actor.
-        """
-        return None, {}
-
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         padded = self.checked_batch(tensordict, scalar_actions=False)
         batch, loc, next_loc = self.compact_with_actor(padded)  # [N] valid steps: the critics never see padding
@@ -269,13 +261,11 @@ class MADDPGLoss(EpisodeLoss):
         loss_actor, adv = self._actor_loss(batch, obs_j, loc, q.detach(), b)
         if self.action_penalty:
             loss_actor = loss_actor + self.action_penalty * masked_mean(loc.pow(2), batch.mask)
-        extra, diagnostics = self.actor_extras(batch, obs_j, loc, adv.detach() + b)
-        if extra is not None:
-            loss_actor = loss_actor + extra
+        diagnostics: dict[str, torch.Tensor] = {}
         if self.shield_imitation:
             imitation = self._shield_imitation(tensordict, padded.mask, loc)
             loss_actor = loss_actor + self.shield_imitation * imitation
-            diagnostics = {**diagnostics, "imitation": imitation.detach()}
+            diagnostics["imitation"] = imitation.detach()
 
         mask = batch.mask
         with torch.no_grad():

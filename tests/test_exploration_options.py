@@ -1,4 +1,4 @@
-"""Exploration for large swarms: noise on a share of the UAVs per episode, time-correlated noise."""
+"""Exploration for large swarms: noise on a share of the UAVs, drawn per episode."""
 from __future__ import annotations
 
 import math
@@ -56,21 +56,8 @@ def test_a_share_of_the_uavs_explores_for_a_whole_episode():
     assert not torch.equal(action[: B // 2] != loc[: B // 2], explorers[: B // 2])
 
 
-def test_correlated_noise_holds_its_spread_and_its_lag_one_correlation():
-    module = _explore(noise_correlation=0.8)
-    loc = torch.zeros(B, N, 1)
-    torch.manual_seed(0)
-    steps = [module(_td(loc, t == 0))["agents", "action"] for t in range(12)]
-    for t in (0, 11):  # the stationary spread from the first step on (clipping at +-1 is rare at 0.3)
-        assert steps[t].std().item() == pytest.approx(0.3, rel=0.05)
-    lag1 = torch.corrcoef(torch.stack([steps[10].flatten(), steps[11].flatten()]))[0, 1].item()
-    assert lag1 == pytest.approx(0.8, abs=0.03)
-    restarted = module(_td(loc, True))["agents", "action"]  # a new episode forgets the old noise
-    assert abs(torch.corrcoef(torch.stack([steps[11].flatten(), restarted.flatten()]))[0, 1].item()) < 0.05
-
-
 def test_a_new_batch_shape_starts_every_row_afresh():
-    module = _explore(noise_correlation=0.9, agent_fraction=0.5)
+    module = _explore(agent_fraction=0.5)
     torch.manual_seed(0)
     module(_td(torch.zeros(8, N, 1), False))
     action = module(_td(torch.zeros(3, 2, 1), False))["agents", "action"]  # another env batch: no stale state
@@ -80,7 +67,7 @@ def test_a_new_batch_shape_starts_every_row_afresh():
 def test_no_noise_outside_exploration():
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    module = _explore(agent_fraction=0.5, noise_correlation=0.5)
+    module = _explore(agent_fraction=0.5)
     loc = torch.rand(16, N, 1)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         assert torch.equal(module(_td(loc, True))["agents", "action"], loc)
@@ -88,7 +75,6 @@ def test_no_noise_outside_exploration():
 
 @pytest.mark.parametrize("key, value, allowed", [
     ("agent_fraction", 0.0, "a float in (0, 1]"), ("agent_fraction", 1.5, "a float in (0, 1]"),
-    ("noise_correlation", 1.0, "a float in [0, 1)"), ("noise_correlation", -0.1, "a float in [0, 1)"),
 ])
 def test_bad_values_are_refused_in_one_line(key, value, allowed):
     with pytest.raises(ConfigError, match=rf"^exploration.{key}={value} is invalid; allowed: {re_escape(allowed)}$"):
@@ -98,16 +84,15 @@ def test_bad_values_are_refused_in_one_line(key, value, allowed):
 
 
 @pytest.mark.parametrize("algo", ["coma", "mappo", "ippo"])
-def test_learners_that_explore_by_their_policy_refuse_the_noise_options(algo):
+def test_learners_that_explore_by_their_policy_refuse_the_option(algo):
     with pytest.raises(ConfigError,
                        match=rf"^exploration.agent_fraction=0.5 is invalid; allowed: 1.0 with algo={algo}"):
         validate(make_cfg(".", f"algo={algo}", "exploration.agent_fraction=0.5"))
 
 
-def test_a_run_trains_with_both_options(tmp_path):
-    trainer = Trainer(make_cfg(tmp_path, "exploration.agent_fraction=0.5", "exploration.noise_correlation=0.7"))
-    explore = trainer.learner.exploration
-    assert (explore.agent_fraction, explore.noise_correlation) == (0.5, 0.7)
+def test_a_run_trains_with_the_option(tmp_path):
+    trainer = Trainer(make_cfg(tmp_path, "exploration.agent_fraction=0.5"))
+    assert trainer.learner.exploration.agent_fraction == 0.5
     summary = trainer.run()
     assert summary["episodes"] == 16 and summary["updates"] > 0 and math.isfinite(summary["eval"]["success_rate"])
 

@@ -270,8 +270,6 @@ def test_on_policy_options_are_checked():
         make_loss(actor_update="ppo")
     with pytest.raises(ValueError, match="baseline_every=2 is invalid with actor_update='on_policy'"):
         make_loss(actor_update="on_policy", baseline_every=2)
-    with pytest.raises(ValueError, match="greedy_pull=1.0 needs actor_update='dpg'"):
-        make_loss(actor_update="on_policy", greedy_pull=1.0)
     algo_config({"name": "code", "actor_update": "on_policy"}).check()
     with pytest.raises(ConfigError, match="algo.actor_update='ppo' is invalid; allowed: dpg | stochastic | on_policy"):
         algo_config({"name": "code", "actor_update": "ppo"}).check()

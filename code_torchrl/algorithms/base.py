@@ -57,8 +57,6 @@ class ExplorationConfig:
     noise_std: float = 0.5
     # < 1: only this share of the UAVs, drawn per episode, explore (models.EpsilonMixExploration)
     agent_fraction: float = 1.0
-    # > 0: each UAV's noise is an AR(1) process over the episode with this coefficient
-    noise_correlation: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -163,7 +161,6 @@ class AlgoConfig(ABC):
             annealing_episodes=exploration.anneal_episodes,
             noise_std=exploration.noise_std,
             agent_fraction=exploration.agent_fraction,
-            noise_correlation=exploration.noise_correlation,
         )
 
     @abstractmethod

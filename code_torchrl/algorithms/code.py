@@ -32,7 +32,6 @@ class CoDeConfig(MADDPGConfig):
     # under dpg the baseline does not enter the gradient: it is computed (and logged) on every
     # k-th update only; the stochastic and on_policy updates compute it on every update
     baseline_every: int = 10
-    greedy_pull: float = 0.0  # dpg: pull the actor toward its best sampled action (CoDeLoss)
 
     def check(self) -> None:
         super().check()
@@ -41,9 +40,6 @@ class CoDeConfig(MADDPGConfig):
         for key in ("num_samples", "sigma"):
             check(getattr(self, key) > 0, f"algo.{key}", getattr(self, key), "> 0")
         check(self.baseline_every >= 1, "algo.baseline_every", self.baseline_every, ">= 1")
-        check(self.greedy_pull >= 0.0, "algo.greedy_pull", self.greedy_pull, "a float >= 0")
-        check(not self.greedy_pull or self.actor_update == "dpg", "algo.greedy_pull", self.greedy_pull,
-              "0 unless algo.actor_update=dpg")
 
     def build(self, task: TaskSpec, exploration: ExplorationConfig) -> Learner:
         actor, explore = self.actor_and_exploration(task, exploration)
@@ -58,7 +54,6 @@ class CoDeConfig(MADDPGConfig):
             sigma=self.sigma,
             normalize_advantage=self.normalize_advantage and not dpg,
             baseline_every=self.baseline_every if dpg else 1,
-            greedy_pull=self.greedy_pull,
             **self.loss_options(),
         )
         return self.learner(actor, explore, loss)

@@ -68,20 +68,13 @@ class EpsilonMixExploration(AnnealedEpsilon):
     Reads ``loc_key``, writes ``action_key`` clipped to ``[low, high]``; without noise
     (the deterministic action) under any exploration type but ``RANDOM``.
 
-    Two options for large swarms, whose members otherwise collide with each other under
-    independent per-step noise before they meet an obstacle (both off by default, and then
-    the module draws exactly what it always drew):
-
-    - ``agent_fraction < 1``: at the start of each episode (``is_init_key`` true) every UAV of
-      that environment is chosen to explore with this probability; the others fly ``pi(o)``
-      unchanged for the whole episode.
-    - ``noise_correlation = rho > 0``: the noise of each UAV is an AR(1) process over the
-      episode's steps, ``N_t = rho N_{t-1} + sqrt(1 - rho^2) Z_t`` (the same spread
-      ``noise_std``, drawn fresh at an episode's first step), so a UAV holds a turn for
-      about ``1 / (1 - rho)`` steps instead of jittering around its course.
-
-    Both keep per-environment state between calls (one collector's batch of environments);
-    a tensordict without ``is_init_key`` (or of another batch shape) starts every row afresh.
+    ``agent_fraction < 1``, for large swarms whose members otherwise collide with each other
+    under independent per-step noise before they meet an obstacle (off by default, and then
+    the module draws exactly what it always drew): at the start of each episode
+    (``is_init_key`` true) every UAV of that environment is chosen to explore with this
+    probability; the others fly ``pi(o)`` unchanged for the whole episode. The choice is kept
+    per environment between calls (one collector's batch of environments); a tensordict
+    without ``is_init_key`` (or of another batch shape) starts every row afresh.
     """
 
     def __init__(
@@ -92,7 +85,6 @@ class EpsilonMixExploration(AnnealedEpsilon):
         annealing_episodes: int = 12_000,
         noise_std: float = 1.0,
         agent_fraction: float = 1.0,
-        noise_correlation: float = 0.0,
         loc_key: NestedKey = ("agents", "loc"),
         action_key: NestedKey = ("agents", "action"),
         is_init_key: NestedKey = "is_init",
@@ -102,16 +94,13 @@ class EpsilonMixExploration(AnnealedEpsilon):
         super().__init__(eps_init=eps_init, eps_end=eps_end, annealing_episodes=annealing_episodes)
         if not 0.0 < agent_fraction <= 1.0:
             raise ValueError(f"agent_fraction={agent_fraction!r} is invalid; allowed: a float in (0, 1]")
-        if not 0.0 <= noise_correlation < 1.0:
-            raise ValueError(f"noise_correlation={noise_correlation!r} is invalid; allowed: a float in [0, 1)")
         self.loc_key = unravel_key(loc_key)
         self.action_key = unravel_key(action_key)
         self.is_init_key = unravel_key(is_init_key)
         self.in_keys = [self.loc_key]
         self.out_keys = [self.action_key]
         self.noise_std, self.low, self.high = float(noise_std), float(low), float(high)
-        self.agent_fraction, self.noise_correlation = float(agent_fraction), float(noise_correlation)
-        self._noise: torch.Tensor | None = None  # the previous step's noise (noise_correlation > 0)
+        self.agent_fraction = float(agent_fraction)
         self._explorers: torch.Tensor | None = None  # the UAVs exploring this episode (agent_fraction < 1)
 
     def _episode_starts(self, tensordict: TensorDictBase, loc: torch.Tensor) -> torch.Tensor:
@@ -126,17 +115,6 @@ class EpsilonMixExploration(AnnealedEpsilon):
         """Whether the kept state belongs to no environment of this batch (none yet, or another batch shape)."""
         return state is None or state.shape != loc.shape
 
-    def _draw_noise(self, tensordict: TensorDictBase, loc: torch.Tensor) -> torch.Tensor:
-        fresh = torch.randn_like(loc) * self.noise_std
-        if self.noise_correlation == 0.0:
-            return fresh
-        if not self._stale(self._noise, loc):
-            rho = self.noise_correlation
-            fresh = torch.where(self._episode_starts(tensordict, loc), fresh,
-                                rho * self._noise + math.sqrt(1.0 - rho * rho) * fresh)
-        self._noise = fresh
-        return fresh
-
     def _explorer_mask(self, tensordict: TensorDictBase, loc: torch.Tensor) -> torch.Tensor:
         drawn = (torch.rand(loc.shape[:-1], device=loc.device).unsqueeze(-1) < self.agent_fraction).expand_as(loc)
         if not self._stale(self._explorers, loc):
@@ -147,7 +125,7 @@ class EpsilonMixExploration(AnnealedEpsilon):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loc = tensordict.get(self.loc_key)
         if _explores():
-            noise = self._draw_noise(tensordict, loc)
+            noise = torch.randn_like(loc) * self.noise_std
             action = loc * (1 - self.eps) + noise * self.eps
             if self.agent_fraction < 1.0:
                 action = torch.where(self._explorer_mask(tensordict, loc), action, loc)
