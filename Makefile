@@ -1,7 +1,8 @@
 # code-torchrl: the everyday commands.
 #
 #   make train   train CoDe on 2U1O with the small default budget (extra Hydra overrides: ARGS="seed=1 env=3u2o")
-#   make test    run the test suite (extra pytest flags: PYTEST_ARGS="-m 'not slow' -x")
+#   make test    run the test suite on 2 workers (extra pytest flags: PYTEST_ARGS="-m 'not slow' -x";
+#                PYTEST_WORKERS=0 for one process)
 #   make bench   run the benchmarks in bench/ (extra flags: ARGS=...)
 #   make lint    check the code with ruff (the rules in pyproject.toml)
 #   make venv    create/update .venv (done automatically by the targets above)
@@ -21,6 +22,9 @@ PYTHON  ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
 
 ARGS        ?=
 PYTEST_ARGS ?=
+# pytest-xdist workers (one per core of the 2-core machines it is sized for; 0 runs in this process);
+# --dist loadfile keeps each file's module fixtures in one worker
+PYTEST_WORKERS ?= 2
 BENCH       ?= bench/env_throughput.py
 
 .PHONY: venv train test bench lint clean distclean
@@ -37,7 +41,7 @@ train: venv
 	"$(PY)" -m code_torchrl.train $(ARGS)
 
 test: venv
-	"$(PY)" -m pytest $(PYTEST_ARGS)
+	"$(PY)" -m pytest -n $(PYTEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 
 bench: venv
 	@test -f "$(BENCH)" || { echo "no benchmark script at $(BENCH)"; exit 1; }
