@@ -55,7 +55,8 @@ def main() -> None:
                 with torch.no_grad():
                     module(x)
 
-            print(f"| {name} | {steps} | {cpu_ms(train_pass, args.repeats):.1f} | {cpu_ms(target_pass, args.repeats):.1f} |")
+            train_ms, target_ms = cpu_ms(train_pass, args.repeats), cpu_ms(target_pass, args.repeats)
+            print(f"| {name} | {steps} | {train_ms:.1f} | {target_ms:.1f} |")
 
 
 if __name__ == "__main__":
