@@ -24,13 +24,19 @@ from code_torchrl.models import SHIELD_KEYS
 SHIELD_COUNTS = ("shield_changed", "shield_decisions", "shield_correction")
 
 
-def first_done_metrics(rollout: TensorDictBase) -> TensorDictBase:
-    """Metrics ``[B]`` of each row's first finished episode in a ``[B, T]`` rollout."""
+def first_done(rollout: TensorDictBase) -> torch.Tensor:
+    """``[B]``: the step at which each row of a ``[B, T]`` rollout first finished."""
     done = rollout.get(("next", "done")).squeeze(-1)  # [B, T]
     if not bool(done.any(-1).all()):
         raise RuntimeError("evaluation rollout ended before every episode finished; raise max_steps")
-    first = done.float().argmax(-1)  # index of the first True
-    rows = torch.arange(done.shape[0], device=done.device)
+    return done.float().argmax(-1)  # index of the first True
+
+
+def first_done_metrics(rollout: TensorDictBase, first: torch.Tensor | None = None) -> TensorDictBase:
+    """Metrics ``[B]`` of each row's first finished episode in a ``[B, T]`` rollout (``first``: its
+    :func:`first_done`, if already known)."""
+    first = first_done(rollout) if first is None else first
+    rows = torch.arange(first.shape[0], device=first.device)
     return rollout.get("next").get("metrics")[rows, first]
 
 
@@ -63,10 +69,9 @@ def evaluate(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase], s
     env.set_seed(seed)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = env.rollout(max_steps, policy, break_when_any_done=False, auto_reset=True)
-    metrics = first_done_metrics(rollout)
-    done = rollout.get(("next", "done")).squeeze(-1)
-    first = done.float().argmax(-1, keepdim=True)
-    counts = shield_counts(rollout, torch.arange(done.shape[1], device=done.device) <= first)
+    first = first_done(rollout)
+    metrics = first_done_metrics(rollout, first)
+    counts = shield_counts(rollout, torch.arange(rollout.shape[1], device=first.device) <= first.unsqueeze(-1))
     for key, value in (counts or {}).items():
         metrics.set(key, value)
     return metrics

@@ -26,12 +26,12 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
+from code_torchrl.buffer import MASK_KEY
 from code_torchrl.models import SHIELD_KEYS
 
 __all__ = ["ACTION_KEY", "REWARD_KEY", "SHIELD_TARGET_KEYS", "MarginShaping", "shield_feedback"]
 
 ACTION_KEY = ("agents", "action")
-MASK_KEY = ("collector", "mask")
 REWARD_KEY = ("next", "agents", "reward")
 #: the executed (shielded) action and the changed flag, as the imitation term reads them
 SHIELD_TARGET_KEYS = {"target": ("agents", "shield_action"), "changed": SHIELD_KEYS["changed"]}

@@ -164,12 +164,19 @@ class Trainer:
             # annealed out of collection only: validation and test fly through it as deployed
             self.collection_shield = shield() if cfg.train.shield_anneal_episodes else deployed
             self.learner.shield(self.collection_shield, evaluation=deployed)
+        # what the replay learns beyond the task's reward (code_torchrl.shield_feedback): the shield's
+        # corrections, and the margin shaping
+        self.shield_imitation = float(getattr(self.learner.loss, "shield_imitation", 0.0))
+        for key, value, needs_shield in (("train.shield_penalty", cfg.train.shield_penalty, True),
+                                         ("algo.shield_imitation", self.shield_imitation, True),
+                                         ("train.margin_shaping", cfg.train.margin_shaping, False)):
+            if value and needs_shield and not cfg.train.shield:
+                raise ConfigError(f"{key}={value} needs train.shield=true: it learns from the shield's corrections")
+            if value and self.learner.on_policy:
+                raise ConfigError(f"{key}={value} is invalid with algo={cfg.algo.name}: it rewrites the replayed "
+                                  "episodes of an off-policy learner")
         self.shaping = None
         if cfg.train.margin_shaping:
-            if self.learner.on_policy:
-                raise ConfigError(f"train.margin_shaping={cfg.train.margin_shaping} is invalid "
-                                  f"with algo={cfg.algo.name}: "
-                                  "it shapes the replayed episodes of an off-policy learner")
             base = self.val_env.base_env  # the task's distances, not train.safety_margin's widened ones
             self.shaping = MarginShaping(base.rules, base.n_uavs, base.n_obstacles, cfg.train.margin_shaping,
                                          gamma=float(cfg.algo.gamma))
@@ -177,15 +184,6 @@ class Trainer:
             raise ConfigError(f"train.shield_anneal_episodes={cfg.train.shield_anneal_episodes} "
                               "needs train.shield=true "
                               "and train.collector_workers=0 (the schedule is set on this process's policy)")
-        # what the replay learns from the shield's corrections (code_torchrl.shield_feedback)
-        self.shield_imitation = float(getattr(self.learner.loss, "shield_imitation", 0.0))
-        for key, value in (("train.shield_penalty", cfg.train.shield_penalty),
-                           ("algo.shield_imitation", self.shield_imitation)):
-            if value and not cfg.train.shield:
-                raise ConfigError(f"{key}={value} needs train.shield=true: it learns from the shield's corrections")
-            if value and self.learner.on_policy:
-                raise ConfigError(f"{key}={value} is invalid with algo={cfg.algo.name}: it rewrites the replayed "
-                                  "episodes of an off-policy learner")
         self.buffer = None if self.learner.on_policy else make_replay_buffer(
             cfg.algo.buffer_episodes, cfg.algo.buffer_steps, cfg.env.max_steps, cfg.algo.batch_episodes,
             keys=self.learner.loss.in_keys, device=cfg.device)

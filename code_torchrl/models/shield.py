@@ -144,9 +144,8 @@ class OneStepShield(TensorDictModuleBase):
             raise ValueError("OneStepShield: fly_probability < 1 needs the env's root 'is_init' [B, 1] and "
                              f"actions [B, n, 1]; got actions of shape {tuple(like.shape)}")
         draw = torch.rand(rows, device=like.device) < self.fly_probability
-        if self._flying is None or self._flying.shape[0] != rows:
-            self._flying = draw
-        self._flying = torch.where(start.reshape(rows).to(torch.bool), draw, self._flying)
+        carried = self._flying is not None and self._flying.shape[0] == rows  # the rows' episodes so far
+        self._flying = torch.where(start.reshape(rows).to(torch.bool), draw, self._flying) if carried else draw
         return self._flying.view(rows, 1, 1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
